@@ -1,0 +1,37 @@
+"""cyclic: a from-scratch toolkit for C_u-equivariant deep learning in pure PyTorch.
+
+Group, representations (trivial, irreps, regular, direct sums), weight-tied
+equivariant linear maps, transformer blocks in regular feature space, patch-grid
+token permutations with their representation defect, image rotation, and an
+equivariance checker.  Conventions: features last; a regular field block is laid
+out ``(..., channels, u)`` flattened (group index fastest); g = k is the
+counter-clockwise rotation by 2*pi*k/u.  See docs/walkthrough.md.
+"""
+from .group import CyclicGroup, check_element, check_order
+from .reps import Irrep, Rep, regular_to_irreps_basis
+from .linear import EquivariantLinear, RegularLinear, hom_basis
+from .nn import (
+    GroupPool, InvariantQKAttention, PointwiseNonlinearity, RegularAdaLayerNorm, RegularLayerNorm,
+    RegularMLP, RegularMultiheadAttention, from_fields, to_fields,
+)
+from .check import EquivarianceResult, check_equivariance
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CyclicGroup", "check_order", "check_element", "Irrep", "Rep", "regular_to_irreps_basis",
+    "EquivariantLinear", "RegularLinear", "hom_basis", "GroupPool", "InvariantQKAttention",
+    "PointwiseNonlinearity", "RegularAdaLayerNorm", "RegularLayerNorm", "RegularMLP",
+    "RegularMultiheadAttention", "from_fields", "to_fields", "EquivarianceResult", "check_equivariance",
+]
+
+# geometry and images are added by cyclic.grid / cyclic.image (imported lazily below
+# so a partial checkout still imports).
+try:  # pragma: no cover - exercised once the modules exist
+    from .grid import *  # noqa: F401,F403
+    from .grid import __all__ as _grid_all
+    from .image import *  # noqa: F401,F403
+    from .image import __all__ as _image_all
+    __all__ += list(_grid_all) + list(_image_all)
+except ImportError:  # pragma: no cover
+    pass

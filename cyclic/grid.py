@@ -1,0 +1,360 @@
+"""Patch-grid geometry of C_u: token reassignment tau~, displacement and defect.
+
+Paper Sec. 3.2 ("Token-level Frame Averaging") and Appendix "Equivariance Analysis",
+"Geometric Characterization of the Defect" (Def. displacement, Prop. exact_cases,
+Table tab:defect_values).
+
+Conventions (used by every function here and by :mod:`cyclic.image`):
+
+* A ViT on an image of n*p x n*p pixels with p x p patches gives N = n*n tokens.
+  Token index ``i = row * n + col`` (row-major; row 0 is the **top** row of the image
+  as displayed, col 0 the left column).  A token sequence has shape ``(..., N, D)``:
+  the token axis is second to last unless a function says otherwise.
+* Patch centre of token i, unit spacing, centred on the image centre:
+  ``p_i = (x, y) = (col - (n-1)/2, (n-1)/2 - row)`` -- x to the right, **y up**.
+* g = k in C_u acts on the plane by the counter-clockwise rotation R_k = R(2*pi*k/u).
+  With y up this is counter-clockwise as displayed, the direction of
+  ``torch.rot90(img, k, dims=(-2, -1))`` for u = 4 (see :func:`cyclic.image.rotate_image`).
+* ``tau~(h)(i) = argmin_j || p_j - R_h p_i ||`` (nearest grid point; "Token-level Frame
+  Averaging" / Notation tau~).  For u | 4 it is an exact permutation and a
+  homomorphism, tau(g) o tau(h) = tau(g + h) (Prop. exact_cases (a)).
+
+Numerical convention that reproduces Table tab:defect_values exactly: R_h p is computed
+elementwise in float64 as ``(c*x - s*y, s*x + c*y)`` with ``c, s = cos, sin(2*pi*h/u)``
+(exact 0/+-1 for multiples of 90 degrees, which only makes their delta exactly 0),
+the distance as ``sqrt(dx*dx + dy*dy)`` and the argmin takes the first (lowest-index)
+minimum.  For u = 8 on even grids the 45-degree images of the diagonal patch centres lie
+exactly on a Voronoi edge (two nearest grid points); which one wins is decided by float64
+rounding of this formula.  Other, mathematically equal, formulas (``torch.cdist``, squared
+distances, rounding + clamping, exact tie-breaking to the lowest index) change the tie
+winners and give a different count of non-zero pairs (and max m smaller by one).
+
+>>> token_reassignment(2, 4)[1]          # 90 deg CCW: TL->BL, TR->TL, BL->BR, BR->TR
+tensor([2, 0, 3, 1])
+>>> x = torch.arange(4.).reshape(4, 1)   # tokens 0..3 of a 2 x 2 grid, D = 1
+>>> rotate_tokens(x, 2, 4, 1).flatten()  # = patch order of torch.rot90 of the image
+tensor([1., 3., 0., 2.])
+>>> r = defect(14, 8)
+>>> r.tokens, round(r.delta_max, 2), r.max_mismatch, round(r.defect_fro, 2), r.nonzero_pairs
+(196, 2.74, 68, 11.66, 38)
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from .group import check_element, check_order
+
+__all__ = [
+    "check_grid", "grid_from_tokens", "patch_centers", "token_reassignment", "displacement",
+    "max_displacement", "DefectReport", "defect", "rotate_tokens", "align_tokens",
+    "align_all_tokens",
+]
+
+
+# ----------------------------------------------------------------------------- validation
+def check_grid(n) -> int:
+    """Validate a grid side n (an integer >= 1); returns it as ``int``.
+
+    >>> check_grid(14)
+    14
+    >>> check_grid(0)
+    Traceback (most recent call last):
+    ...
+    ValueError: grid size n must be an integer >= 1, got 0
+    """
+    ok = not isinstance(n, bool)
+    if ok:
+        try:
+            ok = int(n) == n and int(n) >= 1
+        except (TypeError, ValueError):
+            ok = False
+    if not ok:
+        raise ValueError(f"grid size n must be an integer >= 1, got {n!r}")
+    return int(n)
+
+
+def grid_from_tokens(N) -> int:
+    """Side n of the square grid with N = n*n tokens; ``ValueError`` if N is not a square.
+
+    >>> grid_from_tokens(196)
+    14
+    >>> grid_from_tokens(60)
+    Traceback (most recent call last):
+    ...
+    ValueError: expected a square number of tokens N = n*n, got N = 60 (7*7 = 49, 8*8 = 64)
+    """
+    if isinstance(N, bool):
+        raise ValueError(f"number of tokens must be an integer >= 1, got {N!r}")
+    try:
+        ok = int(N) == N and int(N) >= 1
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"number of tokens must be an integer >= 1, got {N!r}")
+    N = int(N)
+    n = math.isqrt(N)
+    if n * n != N:
+        raise ValueError(
+            f"expected a square number of tokens N = n*n, got N = {N} ({n}*{n} = {n * n}, {n + 1}*{n + 1} = {(n + 1) ** 2})")
+    return n
+
+
+def _check_tokens(x: torch.Tensor, n: int, dim: int) -> int:
+    """Check that ``x.shape[dim] == n*n``; returns the normalised (non-negative) dim."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"expected a torch.Tensor of tokens, got {type(x).__name__}")
+    if x.dim() == 0:
+        raise ValueError("expected a token tensor with a token axis, got a 0-d tensor")
+    try:
+        d = dim % x.dim() if -x.dim() <= dim < x.dim() else None
+    except TypeError:
+        d = None
+    if d is None:
+        raise ValueError(f"token axis dim={dim!r} is out of range for a tensor of shape {tuple(x.shape)}")
+    if x.shape[d] != n * n:
+        raise ValueError(
+            f"expected N = n*n = {n * n} tokens, got {x.shape[d]} (n = {n}, token axis {dim}, shape {tuple(x.shape)})")
+    return d
+
+
+# ----------------------------------------------------------------------------- geometry
+def patch_centers(n) -> torch.Tensor:
+    """Patch centres of an n x n grid, shape ``(N, 2)`` float64, row-major tokens.
+
+    ``p_i = (col - (n-1)/2, (n-1)/2 - row)`` for ``i = row*n + col`` (x right, y up,
+    unit spacing p = 1, centred on the image centre; Def. displacement).
+
+    >>> patch_centers(2)
+    tensor([[-0.5000,  0.5000],
+            [ 0.5000,  0.5000],
+            [-0.5000, -0.5000],
+            [ 0.5000, -0.5000]], dtype=torch.float64)
+    """
+    return _centers(check_grid(n)).clone()
+
+
+@functools.lru_cache(maxsize=None)
+def _centers(n: int) -> torch.Tensor:
+    r = torch.arange(n, dtype=torch.float64)
+    row, col = torch.meshgrid(r, r, indexing="ij")
+    c = (n - 1) / 2.0
+    return torch.stack([col - c, c - row], dim=-1).reshape(n * n, 2)
+
+
+@functools.lru_cache(maxsize=64)
+def _tables(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached (tau~ (u, N) int64, delta (u, N) float64).  Internal: never mutate."""
+    p = _centers(n)
+    N = n * n
+    x, y = p[:, 0], p[:, 1]
+    tau = torch.empty(u, N, dtype=torch.long)
+    delta = torch.empty(u, N, dtype=torch.float64)
+    # chunk the (rows x N) distance matrix to bound memory on large grids
+    chunk = max(1, (1 << 22) // N)
+    for h in range(u):  # loop over group elements (not tokens)
+        if (4 * h) % u == 0:        # multiples of 90 deg: exact cos/sin, so delta == 0 exactly
+            c, s = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[(4 * h) // u]
+        else:
+            th = 2.0 * math.pi * h / u
+            c, s = math.cos(th), math.sin(th)
+        qx = c * x - s * y          # R_h p_i, elementwise (see module docstring)
+        qy = s * x + c * y
+        for a in range(0, N, chunk):
+            dx = qx[a:a + chunk, None] - x[None, :]
+            dy = qy[a:a + chunk, None] - y[None, :]
+            d = torch.sqrt(dx * dx + dy * dy)   # (rows, N): || R_h p_i - p_j ||
+            idx = d.argmin(dim=1)               # first minimal index on ties
+            tau[h, a:a + chunk] = idx
+            delta[h, a:a + chunk] = d.gather(1, idx[:, None])[:, 0]
+    return tau, delta
+
+
+def token_reassignment(n, u) -> torch.Tensor:
+    """Nearest-neighbour token reassignment tau~, shape ``(u, N)`` int64.
+
+    ``tau[h, i] = tau~(h)(i) = argmin_j || p_j - R_h p_i ||`` ("Token-level Frame
+    Averaging", Notation tau~): the grid position token i lands on when the image is
+    rotated by h.  For u | 4 every row is an exact permutation and
+    ``tau[(g+h) % u] == tau[g][tau[h]]`` (Prop. exact_cases (a)); for other u rows
+    need not be permutations.  Cached per (n, u); a fresh copy is returned.
+
+    >>> token_reassignment(3, 4)[1].reshape(3, 3)   # where each token goes under +90 deg
+    tensor([[6, 3, 0],
+            [7, 4, 1],
+            [8, 5, 2]])
+    """
+    return _tables(check_grid(n), check_order(u))[0].clone()
+
+
+def displacement(n, u) -> torch.Tensor:
+    """Spatial displacement delta, shape ``(u, N)`` float64 (Def. displacement).
+
+    ``delta[h, i] = || p_{tau~(h)(i)} - R_h p_i ||_2``; zero for u | 4 (Prop. exact_cases (a)).
+
+    >>> float(displacement(4, 4).max())
+    0.0
+    """
+    return _tables(check_grid(n), check_order(u))[1].clone()
+
+
+def max_displacement(n, u) -> float:
+    """delta_max = max over h, i of delta_h(i) (Def. displacement; Table tab:defect_values).
+
+    >>> round(max_displacement(16, 8), 2)
+    3.15
+    """
+    return float(_tables(check_grid(n), check_order(u))[1].max())
+
+
+# ----------------------------------------------------------------------------- defect
+@dataclass(frozen=True)
+class DefectReport:
+    """Representation defect of tau~ on an n x n grid for C_u (Def. defect,
+    Prop. exact_cases (d), Table tab:defect_values).
+
+    Attributes:
+        grid: n.  order: u.  tokens: N = n*n.
+        delta_max: max displacement (Def. displacement).
+        mismatch: ``(u, u)`` int64, ``mismatch[g, h] = m(g, h) =
+            #{i : tau~(g)(tau~(h)(i)) != tau~(g+h)(i)}`` (function composition).
+        fro: ``(u, u)`` float64, ``||D(g, h)||_F = sqrt(2 m(g, h))``.
+        max_mismatch: max m.  mismatch_fraction: max m / N.  defect_fro: sqrt(2 max m).
+        nonzero_pairs: number of pairs (g, h) with m > 0.  total_pairs: u*u.
+        worst_pair: the first (g, h) (row-major) attaining max m.
+    """
+
+    grid: int
+    order: int
+    tokens: int
+    delta_max: float
+    mismatch: torch.Tensor = field(repr=False)
+    fro: torch.Tensor = field(repr=False)
+    max_mismatch: int
+    mismatch_fraction: float
+    defect_fro: float
+    nonzero_pairs: int
+    total_pairs: int
+    worst_pair: tuple
+
+    def as_dict(self, digits: int = 4) -> dict:
+        """The summary row of Table tab:defect_values as a JSON-ready dict (the CLI's keys).
+
+        >>> defect(16, 8).as_dict()["nonzero_pairs"]
+        '34/64'
+        """
+        return {
+            "grid": self.grid,
+            "order": self.order,
+            "tokens": self.tokens,
+            "delta_max": round(self.delta_max, digits),
+            "max_mismatch": self.max_mismatch,
+            "mismatch_fraction": round(self.mismatch_fraction, 6),
+            "defect_fro": round(self.defect_fro, digits),
+            "nonzero_pairs": f"{self.nonzero_pairs}/{self.total_pairs}",
+        }
+
+
+def defect(n, u) -> DefectReport:
+    """Defect of nearest-neighbour reassignment for all ordered pairs (g, h) in C_u.
+
+    Implements Def. defect via Prop. exact_cases (d): ``m(g, h) = #{i : [tau~(g) o
+    tau~(h)](i) != tau~(gh)(i)}`` and ``||D(g, h)||_F = sqrt(2 m)``; reproduces Table
+    tab:defect_values for C_8 on n = 14, 16, 24, 32 (see module docstring for the
+    floating-point convention).  Zero for u | 4 (Prop. exact_cases (a)); for C_8 zero on
+    C_4 x C_4 (Prop. exact_cases (c)).
+
+    >>> r = defect(32, 8)
+    >>> r.max_mismatch, round(r.mismatch_fraction, 3), f"{r.nonzero_pairs}/{r.total_pairs}"
+    (328, 0.32, '38/64')
+    >>> defect(5, 4).max_mismatch
+    0
+    """
+    n, u = check_grid(n), check_order(u)
+    tau, delta = _tables(n, u)
+    N = n * n
+    comp = tau[:, tau]                                    # (g, h, i) -> tau[g, tau[h, i]]
+    e = torch.arange(u)
+    target = tau[(e[:, None] + e[None, :]) % u]           # (g, h, i) -> tau[g+h, i]
+    m = (comp != target).sum(dim=-1)                      # (u, u)
+    mmax = int(m.max())
+    flat = int(torch.argmax((m == mmax).to(torch.int8)))
+    return DefectReport(
+        grid=n, order=u, tokens=N, delta_max=float(delta.max()), mismatch=m,
+        fro=torch.sqrt(2.0 * m.to(torch.float64)), max_mismatch=mmax,
+        mismatch_fraction=mmax / N, defect_fro=math.sqrt(2 * mmax),
+        nonzero_pairs=int((m > 0).sum()), total_pairs=u * u, worst_pair=(flat // u, flat % u),
+    )
+
+
+# ----------------------------------------------------------------------------- apply side
+def rotate_tokens(x: torch.Tensor, n, u, g, dim: int = -2) -> torch.Tensor:
+    """Act with g on a token sequence: pull-back gather ``y[i] = x[tau~(g^-1)(i)]``.
+
+    Args:
+        x: tokens ``(..., N, D)`` (token axis ``dim``, default second to last), N = n*n.
+        n, u, g: grid side, group order, element (any integer, reduced mod u).
+    Returns:
+        y of the same shape: output position i takes the token sitting where
+        R_g^-1 p_i lands.  For u | 4 this is the exact push-forward permutation
+        tau(g) of Sec. 3.2 / Prop. exact_equivariance (token j moves to tau(g)(j)), and
+        for patch tokens it matches :func:`cyclic.image.rotate_image` exactly.
+
+    >>> x = torch.arange(9.).reshape(9, 1)
+    >>> rotate_tokens(x, 3, 4, 1).reshape(3, 3)
+    tensor([[2., 5., 8.],
+            [1., 4., 7.],
+            [0., 3., 6.]])
+    """
+    n, u = check_grid(n), check_order(u)
+    g = check_element(g, u)
+    d = _check_tokens(x, n, dim)
+    idx = _tables(n, u)[0][(-g) % u].to(x.device)
+    return x.index_select(d, idx)
+
+
+def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2) -> torch.Tensor:
+    """Undo a rotation by h on tokens (the tau(h^-1) gather of Eq. fa_equi).
+
+    ``out[..., i, :] = x_rot[..., tau~(h)(i), :]``: given the tokens of the image rotated
+    by h, return them at canonical positions.  Shapes ``(..., N, D)`` -> ``(..., N, D)``.
+    For u | 4, ``align_tokens(rotate_tokens(x, n, u, g), n, u, g) == x`` exactly.
+
+    >>> x = torch.randn(2, 16, 3)
+    >>> torch.equal(align_tokens(rotate_tokens(x, 4, 4, 3), 4, 4, 3), x)
+    True
+    """
+    n, u = check_grid(n), check_order(u)
+    h = check_element(h, u)
+    d = _check_tokens(x_rot, n, dim)
+    return x_rot.index_select(d, _tables(n, u)[0][h].to(x_rot.device))
+
+
+def align_all_tokens(x: torch.Tensor, n, u) -> torch.Tensor:
+    """Batched :func:`align_tokens` over all of C_u (the inner gather of Eq. fa_equi).
+
+    Args:
+        x: ``(..., u, N, D)``; ``x[..., h, :, :]`` are the tokens of the image rotated by h
+           (e.g. a ViT applied to :func:`cyclic.image.rotate_all`).
+    Returns:
+        ``(..., u, N, D)`` with ``out[..., h, i, :] = x[..., h, tau~(h)(i), :]``.
+        The invariant frame average (Eq. fa_inv) is ``x.mean(-3)``; Eq. fa_equi also applies
+        rho_reg(h^-1) to the features, which is not done here.
+
+    >>> x = torch.randn(16, 5)
+    >>> xs = torch.stack([rotate_tokens(x, 4, 4, h) for h in range(4)])   # (u, N, D)
+    >>> torch.equal(align_all_tokens(xs, 4, 4), x.expand(4, 16, 5))
+    True
+    """
+    n, u = check_grid(n), check_order(u)
+    if not isinstance(x, torch.Tensor) or x.dim() < 3:
+        raise ValueError(f"expected tokens of shape (..., u, N, D), got {tuple(getattr(x, 'shape', ()))}")
+    if x.shape[-3] != u:
+        raise ValueError(f"expected u = {u} group elements on axis -3, got {x.shape[-3]} (shape {tuple(x.shape)})")
+    _check_tokens(x, n, -2)
+    idx = _tables(n, u)[0].to(x.device)                  # (u, N)
+    idx = idx[:, :, None].expand(*x.shape[:-3], u, n * n, x.shape[-1])
+    return torch.gather(x, -2, idx)
