@@ -1,0 +1,133 @@
+"""Collect scripted-expert demonstrations in parallel.
+
+    python -m sim.collect --task pick_place --episodes 100 --out data/pick_place [--json]
+
+Runs the expert on seeds ``--seed-start .. --seed-start + episodes - 1`` (training seeds must
+stay below ``sim.EVAL_SEED_BASE``), keeps successful episodes as demos and records failed seeds
+in the index. Re-running the same command on the same ``--out`` resumes: seeds already in the
+index are skipped. ``--json`` prints a summary object (task, episodes, demos, failures,
+success_rate, steps, seconds, steps_per_second, out).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+
+_ENV = None
+
+
+def _init(task, control, image_size, env_kwargs=None):
+    global _ENV
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from .env import TabletopEnv
+    _ENV = TabletopEnv(task, control=control, image_size=image_size, **(env_kwargs or {}))
+
+
+def _run(seed):
+    from .experts import run_episode
+    return run_episode(_ENV, seed)
+
+
+def collect(task, episodes, out, control="relative", image_size=64, workers=None,
+            seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None) -> dict:
+    """Collect demos into ``out``; returns the summary dict (see module docstring).
+
+    ``env_kwargs`` go to ``TabletopEnv`` (e.g. ``sector``/``yaw_range`` for a narrow
+    training distribution) and are recorded in the index; resuming with different
+    ones is refused."""
+    from .data import DemoWriter
+    from .env import CONTROL_HZ, EVAL_SEED_BASE, task_spec
+    spec = task_spec(task)
+    if seed_start < 0 or seed_start + episodes > EVAL_SEED_BASE:
+        raise ValueError(f"demo seeds must lie in [0, {EVAL_SEED_BASE}); got "
+                         f"[{seed_start}, {seed_start + episodes})")
+    env_kwargs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in (env_kwargs or {}).items()}
+    writer = DemoWriter(out, spec.name, control, image_size, CONTROL_HZ, episodes_per_shard,
+                        env_kwargs=env_kwargs)
+    done = writer.done_seeds
+    todo = [s for s in range(seed_start, seed_start + episodes) if s not in done]
+    workers = workers or max(1, min(len(os.sched_getaffinity(0)), 8))
+    t0 = time.time()
+    steps = succ = fail = 0
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+            bar = tqdm(total=len(todo), desc=f"collect {spec.name}", file=sys.stderr)
+        except ImportError:  # pragma: no cover
+            bar = None
+    ctx = mp.get_context("spawn")
+    try:
+        if workers == 1 or len(todo) <= 1:
+            _init(spec.name, control, image_size, env_kwargs)
+            it = map(_run, todo)
+            pool = None
+        else:
+            pool = ctx.Pool(workers, initializer=_init, initargs=(spec.name, control, image_size, env_kwargs))
+            it = pool.imap(_run, todo, chunksize=1)
+        for ep in it:
+            writer.add(ep)
+            steps += ep["length"]
+            succ += ep["success"]
+            fail += not ep["success"]
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(success=f"{succ}/{succ + fail}")
+        if pool is not None:
+            pool.close(); pool.join()
+    finally:
+        writer.flush()
+        if bar is not None:
+            bar.close()
+    dt = time.time() - t0
+    n_total = len(writer.index["episodes"]) + len(writer.index["failed_seeds"])
+    return {"task": spec.name, "episodes": n_total, "new_episodes": len(todo),
+            "demos": len(writer.index["episodes"]), "failures": len(writer.index["failed_seeds"]),
+            "success_rate": (len(writer.index["episodes"]) / n_total) if n_total else 0.0,
+            "steps": steps, "seconds": round(dt, 3),
+            "steps_per_second": round(steps / dt, 1) if dt > 0 else 0.0,
+            "control": control, "image_size": image_size, "out": str(out)}
+
+
+def narrow_kwargs(sector_deg=None, yaw_range_deg=None) -> dict:
+    """Env kwargs for a restricted scene distribution, from angles in degrees."""
+    import math
+    kw = {}
+    if sector_deg is not None:
+        kw["sector"] = [math.radians(float(x)) for x in sector_deg]
+    if yaw_range_deg is not None:
+        kw["yaw_range"] = [math.radians(float(x)) for x in yaw_range_deg]
+    return kw
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--control", default="relative", choices=["relative", "absolute"])
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument("--episodes-per-shard", type=int, default=25)
+    p.add_argument("--sector", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="degrees: sample object positions in this angular sector (narrow training)")
+    p.add_argument("--yaw-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="degrees: sample object yaws in this range")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    a = p.parse_args(argv)
+    s = collect(a.task, a.episodes, a.out, a.control, a.image_size, a.workers, a.seed_start,
+                a.episodes_per_shard, progress=True, env_kwargs=narrow_kwargs(a.sector, a.yaw_range))
+    if a.json:
+        print(json.dumps(s))
+    else:
+        print(f"{s['task']}: {s['demos']} demos, {s['failures']} failures "
+              f"(success rate {s['success_rate']:.3f}), {s['steps']} steps in {s['seconds']} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,558 @@
+"""The rotation-symmetric tabletop environment (gymnasium API).
+
+Rotation conventions (project-wide): a rotation g by angle theta is counter-clockwise seen from
+above, about the world z axis through the table centre. ``R(theta)`` is the 2x2 rotation matrix.
+
+Observation (``gymnasium.spaces.Dict``):
+
+* ``"top"``   (H, W, 3) uint8 - top-down camera; under g the image rotates:
+  for theta = 90 deg it is ``np.rot90(top, k=1, axes=(0, 1))``.
+* ``"wrist"`` (H, W, 3) uint8 - camera on the gripper; invariant under g.
+* ``"state"`` (6,) float32 - ``[x, y, z, cos(yaw), sin(yaw), finger_width]`` of the pinch point;
+  (x, y) and (cos, sin) are rho_1 (rotate by R(theta)), z and width invariant
+  (``sim.STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"``).
+* ``"instruction"`` str (``gymnasium.spaces.Text``) - invariant.
+
+Actions (float32):
+
+* ``control="relative"``: ``[dx, dy, dz, dyaw, grip]``; (dx, dy) rho_1, the rest invariant
+  (``"1xR1 + 3x0"``). (dx, dy) is clipped to the disk of radius ``MAX_DXY``, dz to +-``MAX_DZ``,
+  dyaw to +-``MAX_DYAW`` (all rotation symmetric).
+* ``control="absolute"``: ``[x, y, z, cos(yaw), sin(yaw), grip]``; (x, y) and (cos, sin) rho_1,
+  z and grip invariant (``"1xR1 + 1x0 + 1xR1 + 1x0"``). The target is approached with the same
+  per-step rate limits as the relative mode; (cos, sin) need not be normalised (only its angle is
+  used; a near-zero vector keeps the current yaw).
+
+``grip`` in [-1, 1]: -1 fully open, +1 fully closed; the finger gap target is
+``MAX_WIDTH * (1 - grip) / 2`` (position-controlled fingers with limited force, so a closed
+gripper squeezes an object). The gripper position is always clipped to the disk
+``|xy| <= WORKSPACE_RADIUS`` and ``Z_MIN <= z <= Z_MAX``. Out-of-range values are clipped;
+actions of the wrong shape or with non-finite entries raise ``ValueError``.
+
+``info`` (every step/reset): ``object_pos`` (K, 3) float32, ``object_yaw`` (K,) float32,
+``object_names`` / ``object_kinds`` / ``object_colors`` (tuples of K str), ``focus_xy`` (2, 2)
+float32 (row 0: xy of the object to move, row 1: xy of its destination; rows are rho_1),
+``success`` bool, ``physics_error`` bool, ``executed_relative`` (5,) / ``executed_absolute`` (6,)
+float32 (the actually executed command in both parameterisations, after clipping),
+``seed``, ``rotation``.
+
+Seeds convention: demonstration/training seeds are 0 .. 999_999; evaluation seeds start at
+``EVAL_SEED_BASE = 1_000_000``.
+"""
+from __future__ import annotations
+
+import math
+import string
+from dataclasses import dataclass
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from . import scene as S
+
+STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"
+ACTION_REPS = {"relative": "1xR1 + 3x0", "absolute": "1xR1 + 1x0 + 1xR1 + 1x0"}
+EVAL_SEED_BASE = 1_000_000
+TRAIN_SEED_MAX = 999_999
+
+CONTROL_HZ = 10
+N_SUBSTEPS = 25                 # 25 x 4 ms = 0.1 s per control step
+MAX_DXY = 0.04
+MAX_DZ = 0.04
+MAX_DYAW = 0.5
+INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " .,'-"
+INSTRUCTION_MAX_LEN = 120
+
+
+def wrap_angle(a):
+    """Wrap angle(s) to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def rot2(theta: float) -> np.ndarray:
+    """2x2 CCW rotation matrix R(theta)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def _quat_yaw(q: np.ndarray) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+# ----------------------------------------------------------------------------- tasks
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task: object kinds per slot, and which slots the instruction names.
+
+    ``mover`` is the slot index of the object to move, ``dest`` the slot of its destination.
+    """
+    name: str
+    gym_id: str
+    kinds: tuple
+    mover: int
+    dest: int
+    template: str
+    max_steps: int = 120
+
+
+TASK_SPECS = {
+    "pick_place": TaskSpec("pick_place", "EquiVLA/PickPlace-v0",
+                           ("block", "pad", "block", "block", "pad"), 0, 1,
+                           "put the {m} block on the {d} pad"),
+    "stack": TaskSpec("stack", "EquiVLA/Stack-v0",
+                      ("block", "block", "block", "block"), 0, 1,
+                      "stack the {m} block on the {d} block"),
+    "align": TaskSpec("align", "EquiVLA/AlignBar-v0",
+                      ("bar", "marker", "block"), 0, 1,
+                      "place the {m} bar on the {d} marker, aligned with it"),
+}
+TASKS = tuple(s.gym_id for s in TASK_SPECS.values())
+
+
+def task_spec(task: str) -> TaskSpec:
+    """Look a task up by short name (``"pick_place"``) or gymnasium id."""
+    for s in TASK_SPECS.values():
+        if task in (s.name, s.gym_id):
+            return s
+    raise ValueError(f"unknown task {task!r}; expected one of "
+                     f"{sorted(TASK_SPECS)} or {list(TASKS)}")
+
+
+# ----------------------------------------------------------------------------- state rotation
+def rotate_state(state: dict, theta: float) -> dict:
+    """Rotate a full simulator state (from ``TabletopEnv.get_state``) by ``theta`` about z.
+
+    Every free body's position (x, y) and linear velocity (vx, vy) rotate by R(theta) and its
+    orientation is pre-multiplied by the z-rotation; free-joint angular velocities are expressed
+    in the body frame by MuJoCo and are therefore unchanged; heights, finger joints and
+    actuator commands are invariant; the gripper (mocap) pose and the commanded target pose rotate.
+    Quaternions of a composed rotation may differ in sign (same physical rotation).
+    ``theta`` is reduced modulo 2*pi first, so a 2*pi rotation returns an identical state.
+    Returns a new dict; the input is not modified.
+    """
+    theta = float(np.mod(theta, 2 * np.pi))
+    out = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in state.items()}
+    if theta == 0.0:
+        return out
+    R = rot2(theta)
+    qz = _yaw_quat(theta)
+    qpos, qvel = out["qpos"], out["qvel"]
+    for qa, va in zip(out["free_qpos_adr"], out["free_qvel_adr"]):
+        qpos[qa:qa + 2] = R @ qpos[qa:qa + 2]
+        q = _quat_mul(qz, qpos[qa + 3:qa + 7])
+        qpos[qa + 3:qa + 7] = q / np.linalg.norm(q)
+        qvel[va:va + 2] = R @ qvel[va:va + 2]
+    out["mocap_pos"][:, :2] = out["mocap_pos"][:, :2] @ R.T
+    for i in range(out["mocap_quat"].shape[0]):
+        out["mocap_quat"][i] = _quat_mul(qz, out["mocap_quat"][i])
+    tgt = out["target"]
+    tgt[:2] = R @ tgt[:2]
+    tgt[3] = float(wrap_angle(tgt[3] + theta))
+    out["rotation"] = float(wrap_angle(out.get("rotation", 0.0) + theta))
+    return out
+
+
+# ----------------------------------------------------------------------------- environment
+class TabletopEnv(gym.Env):
+    """Language-conditioned tabletop task on a round table (see module docstring for spaces).
+
+    Args:
+        task: short name or gymnasium id (see ``sim.TASKS``).
+        control: ``"relative"`` or ``"absolute"`` (action parameterisation, see module doc).
+        image_size: side of the square top and wrist images (default 64).
+        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns the top image).
+        max_steps: episode time limit in control steps (truncation).
+        sector: ``(lo, hi)`` radians: object centres' polar angles are sampled uniformly in this
+            sector (default the full circle); radii are uniform-in-area in ``POS_RADIUS``.
+        yaw_range: ``(lo, hi)`` radians: object yaws (and the initial gripper yaw) are sampled
+            uniformly in it (default ``(0, 2*pi)``).
+        rotation: default whole-scene rotation (radians) applied after sampling; overridden by
+            ``reset(options={"rotation": theta})``. Seed s with rotation theta is exactly
+            ``rotate_state`` of seed s without rotation.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(self, task="pick_place", control="relative", image_size=64, render_mode=None,
+                 max_steps=None, sector=None, yaw_range=None, rotation=0.0):
+        if control not in ACTION_REPS:
+            raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.spec_task = task_spec(task)
+        self.task = self.spec_task.name
+        self.control = control
+        self.image_size = int(image_size)
+        self.render_mode = render_mode
+        self.max_steps = int(max_steps or self.spec_task.max_steps)
+        self.sector = tuple(sector) if sector is not None else (0.0, 2 * np.pi)
+        self.yaw_range = tuple(yaw_range) if yaw_range is not None else (0.0, 2 * np.pi)
+        self.default_rotation = float(rotation)
+
+        self.model = mujoco.MjModel.from_xml_string(S.build_xml(list(self.spec_task.kinds)))
+        self.data = mujoco.MjData(self.model)
+        self._renderer = None
+        K = len(self.spec_task.kinds)
+        self._obj_body = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"obj{i}")
+                          for i in range(K)]
+        self._obj_geom = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"obj{i}")
+                          for i in range(K)]
+        self._ee_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "ee")
+        jids = [self.model.body_jntadr[b] for b in self._obj_body]
+        ee_j = self.model.body_jntadr[self._ee_body]
+        self._ee_qpos = int(self.model.jnt_qposadr[ee_j])
+        self._all_free_qpos = np.array([self._ee_qpos] + [self.model.jnt_qposadr[j] for j in jids],
+                                       dtype=np.int64)
+        self._all_free_qvel = np.array([self.model.jnt_dofadr[ee_j]] +
+                                       [self.model.jnt_dofadr[j] for j in jids], dtype=np.int64)
+        self._free_qpos = np.array([self.model.jnt_qposadr[j] for j in jids], dtype=np.int64)
+        self._free_qvel = np.array([self.model.jnt_dofadr[j] for j in jids], dtype=np.int64)
+        self._finger_qpos = np.array(
+            [self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+             for n in ("finger_l", "finger_r")])
+
+        n = self.image_size
+        self.observation_space = spaces.Dict({
+            "top": spaces.Box(0, 255, (n, n, 3), np.uint8),
+            "wrist": spaces.Box(0, 255, (n, n, 3), np.uint8),
+            "state": spaces.Box(
+                np.array([-1, -1, 0, -1, -1, 0], np.float32),
+                np.array([1, 1, 1, 1, 1, S.MAX_WIDTH + 0.01], np.float32), dtype=np.float32),
+            "instruction": spaces.Text(max_length=INSTRUCTION_MAX_LEN, min_length=1,
+                                       charset=INSTRUCTION_CHARSET),
+        })
+        if control == "relative":
+            lim = np.array([MAX_DXY, MAX_DXY, MAX_DZ, MAX_DYAW, 1.0], np.float32)
+            self.action_space = spaces.Box(-lim, lim, dtype=np.float32)
+        else:
+            r = S.WORKSPACE_RADIUS
+            self.action_space = spaces.Box(
+                np.array([-r, -r, S.Z_MIN, -1, -1, -1], np.float32),
+                np.array([r, r, S.Z_MAX, 1, 1, 1], np.float32), dtype=np.float32)
+        self._target = np.array([0.0, 0.0, 0.2, 0.0])   # x, y, z, yaw of the mocap target
+        self._grip = -1.0
+        self._steps = 0
+        self._seed = None
+        self._rotation = 0.0
+        self._colors = ("",) * K
+        self._instruction = ""
+        self._physics_error = False
+        self._last_exec = (np.zeros(5, np.float32), np.zeros(6, np.float32))
+
+    # ------------------------------------------------------------------ sampling
+    def _sample_layout(self, rng: np.random.Generator):
+        kinds = self.spec_task.kinds
+        K = len(kinds)
+        for _attempt in range(1000):
+            pos = np.zeros((K, 2))
+            ok = True
+            for i, k in enumerate(kinds):
+                for _ in range(200):
+                    r = S.POS_RADIUS * math.sqrt(rng.uniform())
+                    a = rng.uniform(*self.sector)
+                    p = np.array([r * math.cos(a), r * math.sin(a)])
+                    if all(np.linalg.norm(p - pos[j]) >= max(
+                            S.KINDS[k]["radius"] + S.KINDS[kinds[j]]["radius"] + 0.02, 0.09)
+                           for j in range(i)):
+                        pos[i] = p
+                        break
+                else:
+                    ok = False
+                    break
+            if ok:
+                yaw = rng.uniform(*self.yaw_range, size=K)
+                return pos, yaw
+        raise ValueError(f"could not sample a collision-free layout of {K} objects in sector "
+                         f"{self.sector}; use a wider sector (a half disk works for every task)")
+
+    def _sample_colors(self, rng):
+        names = list(S.COLORS)
+        if self.task == "align":
+            bar = names[rng.integers(0, 6)]
+            rest = [c for c in names[:6] if c != bar]
+            return (bar, "white", rest[rng.integers(0, len(rest))])
+        perm = rng.permutation(6)  # red green blue yellow purple orange
+        return tuple(names[i] for i in perm[:len(self.spec_task.kinds)])
+
+    # ------------------------------------------------------------------ state I/O
+    def get_state(self) -> dict:
+        """Full simulator state as a dict of numpy arrays/scalars (input to ``rotate_state``)."""
+        d = self.data
+        return {
+            "time": float(d.time), "qpos": d.qpos.copy(), "qvel": d.qvel.copy(),
+            "act": d.act.copy(), "ctrl": d.ctrl.copy(), "qacc_warmstart": d.qacc_warmstart.copy(),
+            "mocap_pos": d.mocap_pos.copy(), "mocap_quat": d.mocap_quat.copy(),
+            "target": self._target.copy(), "grip": float(self._grip),
+            "free_qpos_adr": self._all_free_qpos.copy(), "free_qvel_adr": self._all_free_qvel.copy(),
+            "rotation": float(self._rotation),
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Load a state produced by ``get_state`` (possibly rotated) and recompute derived data."""
+        d = self.data
+        d.time = state["time"]
+        d.qpos[:] = state["qpos"]
+        d.qvel[:] = state["qvel"]
+        d.act[:] = state["act"]
+        d.ctrl[:] = state["ctrl"]
+        d.qacc_warmstart[:] = state["qacc_warmstart"]
+        d.mocap_pos[:] = state["mocap_pos"]
+        d.mocap_quat[:] = state["mocap_quat"]
+        self._target = np.array(state["target"], dtype=np.float64)
+        self._grip = float(state["grip"])
+        self._rotation = float(state.get("rotation", 0.0))
+        mujoco.mj_forward(self.model, d)
+
+    def rotate(self, theta: float) -> None:
+        """Rotate the current scene in place by ``theta`` radians (``rotate_state`` + set)."""
+        self.set_state(rotate_state(self.get_state(), theta))
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed=None, options=None):
+        """Reset; ``options={"rotation": theta}`` rotates the sampled scene by theta radians."""
+        super().reset(seed=seed)
+        options = options or {}
+        self._seed = seed
+        rng = self.np_random
+        pos, yaw = self._sample_layout(rng)
+        self._colors = self._sample_colors(rng)
+        ee_yaw = float(rng.uniform(*self.yaw_range))
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        for i, (b, g) in enumerate(zip(self._obj_body, self._obj_geom)):
+            qa = self._free_qpos[i]
+            kind = self.spec_task.kinds[i]
+            d.qpos[qa:qa + 3] = [pos[i, 0], pos[i, 1], S.KINDS[kind]["height"] + 1e-4]
+            d.qpos[qa + 3:qa + 7] = _yaw_quat(float(yaw[i]))
+            self.model.geom_rgba[g, :3] = S.COLORS[self._colors[i]]
+        self._target = np.array([0.0, 0.0, 0.20, float(wrap_angle(ee_yaw))])
+        self._grip = -1.0
+        self._apply_mocap(self._target)
+        d.qpos[self._ee_qpos:self._ee_qpos + 3] = self._target[:3]
+        d.qpos[self._ee_qpos + 3:self._ee_qpos + 7] = _yaw_quat(float(self._target[3]))
+        d.ctrl[:] = S.FINGER_MAX
+        d.qpos[self._finger_qpos] = S.FINGER_MAX
+        self._rotation = 0.0
+        mujoco.mj_forward(self.model, d)
+        theta = float(options.get("rotation", self.default_rotation))
+        if theta != 0.0:
+            self.rotate(theta)
+        self._instruction = self.spec_task.template.format(
+            m=self._colors[self.spec_task.mover], d=self._colors[self.spec_task.dest])
+        self._steps = 0
+        self._physics_error = False
+        self._last_exec = (np.zeros(5, np.float32), self._absolute_of_target(self._target))
+        return self._obs(), self._info()
+
+    def _absolute_of_target(self, t):
+        return np.array([t[0], t[1], t[2], math.cos(t[3]), math.sin(t[3]),
+                         self._grip], np.float32)
+
+    def _apply_mocap(self, t):
+        self.data.mocap_pos[0] = t[:3]
+        self.data.mocap_quat[0] = _yaw_quat(float(t[3]))
+
+    def _check_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        shape = self.action_space.shape
+        if a.shape != shape:
+            raise ValueError(f"action for control={self.control!r} must have shape {shape} "
+                             f"({'[dx, dy, dz, dyaw, grip]' if self.control == 'relative' else '[x, y, z, cos_yaw, sin_yaw, grip]'}), "
+                             f"got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        return a
+
+    def step(self, action):
+        """Apply one 0.1 s control step. Returns (obs, reward, terminated, truncated, info).
+
+        reward is 1.0 on success, else 0.0; ``terminated`` on success or physics error,
+        ``truncated`` at the time limit.
+        """
+        a = self._check_action(action)
+        cur = self._target.copy()
+        if self.control == "relative":
+            dxy, dz, dyaw, grip = a[:2], a[2], a[3], a[4]
+        else:
+            dxy = a[:2] - cur[:2]
+            dz = a[2] - cur[2]
+            n = math.hypot(a[3], a[4])
+            dyaw = float(wrap_angle(math.atan2(a[4], a[3]) - cur[3])) if n > 1e-6 else 0.0
+            grip = a[5]
+        nrm = float(np.linalg.norm(dxy))
+        if nrm > MAX_DXY:
+            dxy = dxy * (MAX_DXY / nrm)
+        dz = float(np.clip(dz, -MAX_DZ, MAX_DZ))
+        dyaw = float(np.clip(dyaw, -MAX_DYAW, MAX_DYAW))
+        grip = float(np.clip(grip, -1.0, 1.0))
+        new = cur.copy()
+        new[:2] = cur[:2] + dxy
+        r = float(np.linalg.norm(new[:2]))
+        if r > S.WORKSPACE_RADIUS:
+            new[:2] *= S.WORKSPACE_RADIUS / r
+        new[2] = float(np.clip(cur[2] + dz, S.Z_MIN, S.Z_MAX))
+        new[3] = float(wrap_angle(cur[3] + dyaw))
+        self._grip = grip
+        exec_rel = np.array([new[0] - cur[0], new[1] - cur[1], new[2] - cur[2],
+                             wrap_angle(new[3] - cur[3]), grip], np.float32)
+        self._target = new
+        self._last_exec = (exec_rel, self._absolute_of_target(new))
+
+        d = self.data
+        d.ctrl[:] = S.FINGER_MAX * (1.0 - grip) / 2.0
+        nwarn0 = self._n_bad_warnings()
+        dyaw_full = float(wrap_angle(new[3] - cur[3]))
+        err = False
+        try:
+            for k in range(1, N_SUBSTEPS + 1):
+                f = k / N_SUBSTEPS
+                interp = np.array([cur[0] + f * (new[0] - cur[0]), cur[1] + f * (new[1] - cur[1]),
+                                   cur[2] + f * (new[2] - cur[2]), cur[3] + f * dyaw_full])
+                self._apply_mocap(interp)
+                mujoco.mj_step(self.model, d)
+        except Exception:  # pragma: no cover - mujoco raises only on severe errors
+            err = True
+        if (err or self._n_bad_warnings() > nwarn0
+                or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel))
+                or np.abs(d.qpos).max() > 10.0):
+            self._physics_error = True
+        self._steps += 1
+        success = (not self._physics_error) and self._success()
+        terminated = bool(success or self._physics_error)
+        truncated = bool(self._steps >= self.max_steps and not terminated)
+        if self._physics_error:
+            # leave a finite, valid state behind so that obs stays inside the space
+            d.qpos[~np.isfinite(d.qpos)] = 0.0
+            d.qvel[:] = 0.0
+            try:
+                mujoco.mj_forward(self.model, d)
+            except Exception:  # pragma: no cover
+                pass
+        return self._obs(), float(success), terminated, truncated, self._info(success)
+
+    def _n_bad_warnings(self) -> int:
+        W = mujoco.mjtWarning
+        return sum(int(self.data.warning[w].number)
+                   for w in (W.mjWARN_BADQACC, W.mjWARN_BADQVEL, W.mjWARN_BADQPOS))
+
+    # ------------------------------------------------------------------ poses / success
+    def object_poses(self):
+        """(pos (K, 3), yaw (K,)) of the objects; pos xy is rho_1, yaw shifts by theta."""
+        d = self.data
+        pos = np.stack([d.xpos[b] for b in self._obj_body])
+        yaw = np.array([_quat_yaw(d.xquat[b]) for b in self._obj_body])
+        return pos, yaw
+
+    def finger_width(self) -> float:
+        """Gap between the fingers (metres), invariant."""
+        return float(self.data.qpos[self._finger_qpos].sum())
+
+    def _success(self) -> bool:
+        pos, yaw = self.object_poses()
+        m, t = self.spec_task.mover, self.spec_task.dest
+        dxy = float(np.linalg.norm(pos[m, :2] - pos[t, :2]))
+        released = self._grip < 0.0
+        if self.task == "pick_place":
+            on = pos[m, 2] < 2 * S.PAD_HALF[1] + S.BLOCK_HALF + 0.01
+            return bool(dxy < 0.03 and on and released)
+        if self.task == "stack":
+            on = abs(pos[m, 2] - pos[t, 2] - 2 * S.BLOCK_HALF) < 0.01
+            base_down = pos[t, 2] < S.BLOCK_HALF + 0.01
+            return bool(dxy < 0.02 and on and base_down and released)
+        # align: bar centred on the marker, long axes parallel (mod pi), resting on the table
+        dyaw = abs(float(wrap_angle(2 * (yaw[m] - yaw[t])))) / 2
+        on = pos[m, 2] < S.BAR_HALF[2] + 0.01
+        return bool(dxy < 0.02 and dyaw < math.radians(10) and on and released)
+
+    def focus_xy(self) -> np.ndarray:
+        """(2, 2) float32: xy of the object to move and of its destination (rows rho_1)."""
+        pos, _ = self.object_poses()
+        return pos[[self.spec_task.mover, self.spec_task.dest], :2].astype(np.float32)
+
+    # ------------------------------------------------------------------ obs / info / render
+    def _render_cam(self, cam: str) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+        self._renderer.update_scene(self.data, camera=cam)
+        return self._renderer.render().copy()
+
+    def proprio(self) -> np.ndarray:
+        """(6,) float32 ``[x, y, z, cos yaw, sin yaw, width]`` (see ``STATE_REP``)."""
+        t = self._target
+        return np.array([t[0], t[1], t[2], math.cos(t[3]), math.sin(t[3]),
+                         min(max(self.finger_width(), 0.0), S.MAX_WIDTH)], np.float32)
+
+    def _obs(self):
+        return {"top": self._render_cam("top"), "wrist": self._render_cam("wrist"),
+                "state": self.proprio(), "instruction": self._instruction}
+
+    def _info(self, success=False):
+        pos, yaw = self.object_poses()
+        return {
+            "object_pos": pos.astype(np.float32), "object_yaw": yaw.astype(np.float32),
+            "object_names": tuple(f"obj{i}" for i in range(len(self._obj_body))),
+            "object_kinds": tuple(self.spec_task.kinds), "object_colors": tuple(self._colors),
+            "focus_xy": self.focus_xy(), "success": bool(success),
+            "physics_error": bool(self._physics_error),
+            "executed_relative": self._last_exec[0].copy(),
+            "executed_absolute": self._last_exec[1].copy(),
+            "task": self.task, "seed": -1 if self._seed is None else int(self._seed),
+            "rotation": float(self._rotation), "step": int(self._steps),
+        }
+
+    @property
+    def instruction(self) -> str:
+        return self._instruction
+
+    @property
+    def target_pose(self) -> np.ndarray:
+        """(4,) commanded gripper pose ``[x, y, z, yaw]`` (the mocap target)."""
+        return self._target.copy()
+
+    def render(self):
+        """Top-camera image (H, W, 3) uint8 when ``render_mode="rgb_array"``."""
+        if self.render_mode != "rgb_array":
+            return None
+        return self._render_cam("top")
+
+    def close(self):
+        if self._renderer is not None:
+            try:
+                self._renderer.close()
+            except Exception:  # pragma: no cover
+                pass
+            self._renderer = None
+
+
+def _make_env(gym_id: str, kwargs: dict):
+    import sim  # noqa: F401  (registers the ids inside spawned worker processes)
+    return gym.make(gym_id, **kwargs)
+
+
+def make_vec_env(task: str, num_envs: int, context: str = "spawn", **kwargs):
+    """``gymnasium.vector.AsyncVectorEnv`` of ``num_envs`` copies of ``task`` (kwargs go to the
+    env). Uses the ``spawn`` start method (safe with EGL contexts); observations are batched:
+    ``top`` (N, H, W, 3), ``state`` (N, 6), ``instruction`` a tuple of N str. Equivalent plain
+    gymnasium usage: ``gym.make("sim:EquiVLA/PickPlace-v0")`` imports ``sim`` in each worker."""
+    import functools
+    gid = task_spec(task).gym_id
+    fns = [functools.partial(_make_env, gid, dict(kwargs)) for _ in range(num_envs)]
+    return gym.vector.AsyncVectorEnv(fns, context=context)
