@@ -20,7 +20,7 @@ import argparse
 import json
 import sys
 
-from .grid import defect
+from .grid import representation_defect
 
 __all__ = ["main", "format_table"]
 
@@ -62,7 +62,7 @@ def main(argv=None) -> int:
                     help="order u of the cyclic group C_u; default 8")
     ap.add_argument("--json", action="store_true", help="one JSON object per grid and line")
     args = ap.parse_args(argv)
-    rows = [defect(n, args.order).as_dict() for n in args.grid]
+    rows = [representation_defect(n, args.order).as_dict() for n in args.grid]
     if args.json:
         for r in rows:
             print(json.dumps({k: r[k] for k in _KEYS}))

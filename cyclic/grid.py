@@ -34,7 +34,7 @@ tensor([2, 0, 3, 1])
 >>> x = torch.arange(4.).reshape(4, 1)   # tokens 0..3 of a 2 x 2 grid, D = 1
 >>> rotate_tokens(x, 2, 4, 1).flatten()  # = patch order of torch.rot90 of the image
 tensor([1., 3., 0., 2.])
->>> r = defect(14, 8)
+>>> r = representation_defect(14, 8)
 >>> r.tokens, round(r.delta_max, 2), r.max_mismatch, round(r.defect_fro, 2), r.nonzero_pairs
 (196, 2.74, 68, 11.66, 38)
 """
@@ -50,7 +50,7 @@ from .group import check_element, check_order
 
 __all__ = [
     "check_grid", "grid_from_tokens", "patch_centers", "token_reassignment", "displacement",
-    "max_displacement", "DefectReport", "defect", "rotate_tokens", "align_tokens",
+    "max_displacement", "DefectReport", "representation_defect", "rotate_tokens", "align_tokens",
     "align_all_tokens",
 ]
 
@@ -243,7 +243,7 @@ class DefectReport:
     def as_dict(self, digits: int = 4) -> dict:
         """The summary row of Table tab:defect_values as a JSON-ready dict (the CLI's keys).
 
-        >>> defect(16, 8).as_dict()["nonzero_pairs"]
+        >>> representation_defect(16, 8).as_dict()["nonzero_pairs"]
         '34/64'
         """
         return {
@@ -258,7 +258,7 @@ class DefectReport:
         }
 
 
-def defect(n, u) -> DefectReport:
+def representation_defect(n, u) -> DefectReport:
     """Defect of nearest-neighbour reassignment for all ordered pairs (g, h) in C_u.
 
     Implements Def. defect via Prop. exact_cases (d): ``m(g, h) = #{i : [tau~(g) o
@@ -267,10 +267,10 @@ def defect(n, u) -> DefectReport:
     floating-point convention).  Zero for u | 4 (Prop. exact_cases (a)); for C_8 zero on
     C_4 x C_4 (Prop. exact_cases (c)).
 
-    >>> r = defect(32, 8)
+    >>> r = representation_defect(32, 8)
     >>> r.max_mismatch, round(r.mismatch_fraction, 3), f"{r.nonzero_pairs}/{r.total_pairs}"
     (328, 0.32, '38/64')
-    >>> defect(5, 4).max_mismatch
+    >>> representation_defect(5, 4).max_mismatch
     0
     """
     n, u = check_grid(n), check_order(u)

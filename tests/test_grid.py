@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from cyclic.grid import (
-    align_all_tokens, align_tokens, check_grid, defect, displacement, grid_from_tokens,
+    align_all_tokens, align_tokens, check_grid, representation_defect, displacement, grid_from_tokens,
     max_displacement, patch_centers, rotate_tokens, token_reassignment,
 )
 
@@ -68,7 +68,7 @@ def test_exact_cases_zero_defect_and_homomorphism(n, u):
         for h in range(u):
             assert torch.equal(tau[g][tau[h]], tau[(g + h) % u])
     assert float(displacement(n, u).abs().max()) == 0.0
-    r = defect(n, u)
+    r = representation_defect(n, u)
     assert r.max_mismatch == 0 and r.nonzero_pairs == 0 and r.defect_fro == 0.0
     assert r.total_pairs == u * u and r.tokens == N and r.delta_max == 0.0
 
@@ -77,7 +77,7 @@ def test_exact_cases_zero_defect_and_homomorphism(n, u):
 def test_paper_defect_table(n):
     """Reproduce Table tab:defect_values (hard-coded published values, rounded as printed)."""
     N, dmax, mmax, pct, fro, nz = PAPER_TABLE[n]
-    r = defect(n, 8)
+    r = representation_defect(n, 8)
     assert (r.grid, r.order, r.tokens) == (n, 8, N)
     assert abs(r.delta_max - dmax) <= 0.005 + 1e-12
     assert r.max_mismatch == mmax
@@ -96,7 +96,7 @@ def test_paper_defect_table(n):
 @pytest.mark.parametrize("n", [5, 6, 14, 16])
 def test_c8_coset_structure(n):
     """Prop. exact_cases (b, c) and the table caption: all C_4 x C_4 pairs have m = 0."""
-    r = defect(n, 8)
+    r = representation_defect(n, 8)
     m = r.mismatch
     even = torch.arange(0, 8, 2)
     assert int(m[even][:, even].abs().sum()) == 0
@@ -110,7 +110,7 @@ def test_c8_coset_structure(n):
 def test_displacement_defect_connection(n, u):
     """Prop. exact_cases (e): a mismatch at i needs delta_h(i) + delta_g(tau_h(i)) + delta_gh(i) >= p = 1."""
     tau, d = token_reassignment(n, u), displacement(n, u)
-    m = defect(n, u).mismatch
+    m = representation_defect(n, u).mismatch
     e = torch.arange(u)
     gh = (e[:, None] + e[None, :]) % u
     bound = d[None, :, :] + d[:, tau] + d[gh]          # (g, h, i): delta_h(i) + delta_g(tau_h(i)) + delta_gh(i)
@@ -202,7 +202,7 @@ def test_bad_grid(bad):
     with pytest.raises(ValueError):
         token_reassignment(bad, 4)
     with pytest.raises(ValueError):
-        defect(bad, 8)
+        representation_defect(bad, 8)
 
 
 def test_bad_order_and_element():

@@ -1,0 +1,27 @@
+"""EquiVLA policy architectures on top of :mod:`cyclic` (paper Sec. 3, Apps. B-E).
+
+Public API::
+
+    from models import build_policy, Policy, PolicyConfig, epsilon_eq, Backbone, pretrain_backbone
+    policy = build_policy("equivla" | "equiactor" | "baseline", group_order=8, control="relative",
+                          backbone=Backbone.load("runs/backbone.safetensors"))
+"""
+from .actor import ACTION_REPS, STATE_REP, EquiActor
+from .backbone import Backbone, FusionTransformer, TinyViT, Tokenizer
+from .baseline import BaselineDiT
+from .equivariance import epsilon_eq
+from .normalize import Normalizer
+from .perceptor import EquiPerceptor, EquivariantAdapter, act_tokens, frame_average
+from .policy import VARIANTS, Policy, PolicyConfig, build_policy, load_policy, save_policy
+
+
+def pretrain_backbone(*args, **kwargs):
+    """See :func:`models.pretrain.pretrain_backbone` (imported lazily)."""
+    from .pretrain import pretrain_backbone as f
+    return f(*args, **kwargs)
+
+
+__all__ = ["ACTION_REPS", "STATE_REP", "EquiActor", "Backbone", "FusionTransformer", "TinyViT", "Tokenizer",
+           "BaselineDiT", "epsilon_eq", "Normalizer", "EquiPerceptor", "EquivariantAdapter", "act_tokens",
+           "frame_average", "VARIANTS", "Policy", "PolicyConfig", "build_policy", "load_policy", "save_policy",
+           "pretrain_backbone"]

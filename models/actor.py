@@ -1,0 +1,171 @@
+"""EquiActor (paper Sec. 3.3, App. B): an SO(2)-equivariant flow-matching Diffusion Transformer.
+
+Token stream ``[state token; H action tokens]``, each ``fields`` regular fields of C_u
+(width ``fields*u``, layout ``(fields, u)`` flattened).  Per layer: adaLN -> equivariant
+cross-attention to the context, adaLN -> equivariant self-attention, adaLN -> regular MLP
+(all residual).  Scores are geometric inner products (invariant); adaLN scale/shift come from
+the invariant flow-time embedding, broadcast over the group axis; learned position embeddings
+live in the trivial representation and are projected trivial -> regular.  The state encoder,
+action encoder and decoder are :class:`cyclic.EquivariantLinear` maps between the sim's
+representations (rho_0, rho_1 and, if a spec asks for it, rho_2 blocks; Eq. action_repr) and
+regular fields.  Hence Eq. (velocity_equivariance):
+``v(rho_a(g) a, k, A(g) z, rho_s(g) s) = rho_a(g) v(a, k, z, s)``.
+
+Context modes: ``"invariant"`` (base VLA + EquiActor: invariant tokens ``(B, S, ctx_dim)``;
+:class:`cyclic.InvariantQKAttention`, Q/K trivial, V regular) and ``"equivariant"`` (EquiVLA:
+regular tokens ``(B, S, ctx_fields*u)`` plus optional invariant tokens ``(B, S', inv_ctx_dim)``
+lifted trivial -> regular and concatenated; :class:`cyclic.RegularMultiheadAttention`).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cyclic import (EquivariantLinear, InvariantQKAttention, Rep, RegularAdaLayerNorm, RegularLayerNorm,
+                    RegularLinear, RegularMLP, RegularMultiheadAttention)
+
+__all__ = ["EquiActor", "timestep_embedding", "TimeEmbedding", "STATE_REP", "ACTION_REPS"]
+
+STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"
+ACTION_REPS = {"relative": "1xR1 + 3x0", "absolute": "1xR1 + 1x0 + 1xR1 + 1x0"}
+
+
+def timestep_embedding(k: torch.Tensor, dim: int, scale: float = 1000.0) -> torch.Tensor:
+    """Sinusoidal embedding of flow time ``k`` (B,) in [0, 1] -> ``(B, dim)`` (k scaled by 1000)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=k.device) / half)
+    a = (k.float() * scale)[:, None] * freqs[None]
+    return torch.cat([torch.cos(a), torch.sin(a)], -1).to(k.dtype if k.is_floating_point() else torch.float32)
+
+
+class TimeEmbedding(nn.Module):
+    """Sinusoid -> MLP: flow time (B,) -> invariant conditioning (B, dim)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, k):
+        return self.mlp(timestep_embedding(k, self.dim))
+
+
+def _ctx_mask(mask, heads):
+    return None if mask is None else mask.bool()[:, None, None, :]
+
+
+class EquiActorLayer(nn.Module):
+    def __init__(self, fields, heads, u, cond_dim, context, ctx_fields, ctx_dim):
+        super().__init__()
+        self.context = context
+        self.n1 = RegularAdaLayerNorm(fields, u, cond_dim)
+        if context == "equivariant":
+            self.cross = RegularMultiheadAttention(fields, heads, u, kv_fields=ctx_fields)
+        else:
+            self.cross = InvariantQKAttention(fields, heads, u, ctx_dim)
+        self.n2 = RegularAdaLayerNorm(fields, u, cond_dim)
+        self.self_attn = RegularMultiheadAttention(fields, heads, u)
+        self.n3 = RegularAdaLayerNorm(fields, u, cond_dim)
+        self.mlp = RegularMLP(fields, 2 * fields, fields, u)
+        self.heads = heads
+
+    def forward(self, x, c, ctx, ctx_mask):
+        x = x + self.cross(self.n1(x, c), ctx, attn_mask=_ctx_mask(ctx_mask, self.heads))
+        x = x + self.self_attn(self.n2(x, c))
+        return x + self.mlp(self.n3(x, c))
+
+
+class EquiActor(nn.Module):
+    """Equivariant flow-matching DiT action head.
+
+    Args:
+        u: group order.  fields: regular fields per token (width ``fields*u``).  depth, heads.
+        horizon: action chunk length H.
+        state_rep, action_rep: spec strings of the (normalised) state and action vectors
+            (defaults: the sim's ``STATE_REP`` and relative-control ``ACTION_REPS``).
+        context: ``"invariant"`` or ``"equivariant"`` (see module docstring).
+        ctx_dim: width of invariant context tokens (``"invariant"``) or of the optional invariant
+            tokens lifted to regular (``"equivariant"``; 0 = none).
+        ctx_fields: regular fields of equivariant context tokens (``"equivariant"``).
+        cond_dim: flow-time embedding width.
+
+    ``velocity(noisy (B, H, A), k (B,), context, state (B, S), context_mask=None, inv_context=None,
+    inv_mask=None) -> (B, H, A)``; context ``(B, S_c, ctx_dim)`` (invariant mode) or
+    ``(B, S_c, ctx_fields*u)`` (equivariant mode); masks ``(B, S_c)`` bool, True = attend.
+    """
+
+    def __init__(self, u: int = 8, fields: int = 16, depth: int = 4, heads: int = 4, horizon: int = 16,
+                 state_rep: str = STATE_REP, action_rep: str = ACTION_REPS["relative"], context: str = "invariant",
+                 ctx_dim: int = 64, ctx_fields: int | None = None, cond_dim: int = 128):
+        super().__init__()
+        if context not in ("invariant", "equivariant"):
+            raise ValueError(f"context must be 'invariant' or 'equivariant', got {context!r}")
+        self.u, self.fields, self.depth, self.heads, self.horizon = u, fields, depth, heads, horizon
+        self.context, self.ctx_dim = context, ctx_dim
+        self.ctx_fields = fields if ctx_fields is None else ctx_fields
+        self.state_rep, self.action_rep = Rep(str(state_rep), u), Rep(str(action_rep), u)
+        reg = Rep.regular(u, fields)
+        self.time = TimeEmbedding(cond_dim)
+        self.state_enc = nn.Sequential(EquivariantLinear(self.state_rep, reg), nn.GELU(), RegularLinear(fields, fields, u))
+        self.action_in = EquivariantLinear(self.action_rep, reg)
+        self.time_in = EquivariantLinear(Rep.trivial(u, cond_dim), reg)
+        self.action_mid = RegularLinear(fields, fields, u)
+        self.pos = nn.Parameter(torch.randn(1, horizon + 1, fields) * 0.02)  # trivial rep
+        self.pos_proj = EquivariantLinear(Rep.trivial(u, fields), reg, bias=False)
+        if context == "equivariant":
+            self.ctx_norm = RegularLayerNorm(self.ctx_fields, u)
+            self.inv_lift = (nn.Sequential(nn.LayerNorm(ctx_dim), EquivariantLinear(Rep.trivial(u, ctx_dim),
+                                                                                   Rep.regular(u, self.ctx_fields)))
+                             if ctx_dim else None)
+        else:
+            self.ctx_norm = nn.LayerNorm(ctx_dim)
+        self.layers = nn.ModuleList([EquiActorLayer(fields, heads, u, cond_dim, context, self.ctx_fields, ctx_dim)
+                                     for _ in range(depth)])
+        self.final_norm = RegularAdaLayerNorm(fields, u, cond_dim)
+        self.decoder = nn.Sequential(RegularLinear(fields, fields, u), nn.GELU(), EquivariantLinear(reg, self.action_rep))
+
+    def prepare_context(self, context, context_mask=None, inv_context=None, inv_mask=None):
+        """Normalise (and in equivariant mode lift + concatenate) the context once per chunk;
+        returns ``(ctx, mask)`` for :meth:`velocity_prepared` (reused over the Euler steps)."""
+        if self.context == "invariant":
+            if context.shape[-1] != self.ctx_dim:
+                raise ValueError(f"EquiActor expects invariant context of width {self.ctx_dim}, got {tuple(context.shape)}")
+            return self.ctx_norm(context), context_mask
+        if context.shape[-1] != self.ctx_fields * self.u:
+            raise ValueError(f"EquiActor (C_{self.u}) expects equivariant context of width {self.ctx_fields}x{self.u}"
+                             f" = {self.ctx_fields * self.u}, got {tuple(context.shape)}")
+        ctx, mask = self.ctx_norm(context), context_mask
+        if inv_context is not None:
+            if self.inv_lift is None:
+                raise ValueError("this EquiActor was built with ctx_dim=0 and takes no invariant context")
+            ctx = torch.cat([ctx, self.inv_lift(inv_context)], 1)
+            if mask is not None or inv_mask is not None:
+                B, dev = ctx.shape[0], ctx.device
+                m1 = mask if mask is not None else torch.ones(B, context.shape[1], dtype=torch.bool, device=dev)
+                m2 = inv_mask if inv_mask is not None else torch.ones(B, inv_context.shape[1], dtype=torch.bool, device=dev)
+                mask = torch.cat([m1.bool(), m2.bool()], 1)
+        return ctx, mask
+
+    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state):
+        B, H, A = noisy.shape
+        if H != self.horizon or A != self.action_rep.dim:
+            raise ValueError(f"EquiActor expects noisy actions (B, {self.horizon}, {self.action_rep.dim}), got {tuple(noisy.shape)}")
+        if state.shape[-1] != self.state_rep.dim:
+            raise ValueError(f"EquiActor expects state (B, {self.state_rep.dim}), got {tuple(state.shape)}")
+        c = self.time(k)
+        s = self.state_enc(state)[:, None]  # (B, 1, W)
+        a = self.action_mid(F.gelu(self.action_in(noisy) + self.time_in(c)[:, None]))
+        x = torch.cat([s, a], 1) + self.pos_proj(self.pos)
+        for layer in self.layers:
+            x = layer(x, c, ctx, ctx_mask)
+        return self.decoder(self.final_norm(x, c)[:, 1:])
+
+    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None):
+        """Velocity field v_theta(a^k, k, z, s) (Eq. flow_loss / velocity_equivariance): (B, H, A)."""
+        ctx, mask = self.prepare_context(context, context_mask, inv_context, inv_mask)
+        return self.velocity_prepared(noisy, k, ctx, mask, state)
+
+    forward = velocity

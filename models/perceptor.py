@@ -1,0 +1,189 @@
+"""EquiPerceptor (paper Sec. 3.2, App. E): token-level frame averaging, projectors, adapter.
+
+Layouts: tokens are ``(B, N, D)`` with ``N = n*n`` row-major patch tokens (row 0 at the image
+top, :mod:`cyclic.grid`); regular features ``(B, N, C*u)`` flattened from ``(B, N, C, u)``
+(group index fastest).  The group acts on the equivariant stream by
+``A(g) = tau(g) (x) rho_reg(g)``: ``cyclic.rotate_tokens`` on the token axis and
+``Rep.regular(u, C).act`` on the features.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cyclic import EquivariantLinear, GroupPool, Rep, RegularLinear, align_all_tokens, rotate_all
+
+__all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens"]
+
+
+def act_tokens(z: torch.Tensor, g: int, u: int, n: int) -> torch.Tensor:
+    """``A(g) z = [tau~(g) (x) rho_reg(g)] z`` for regular tokens ``(..., N, C*u)``."""
+    from cyclic import rotate_tokens
+    C = z.shape[-1] // u
+    return rotate_tokens(Rep.regular(u, C).act(g, z), n, u, g)
+
+
+def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None, generator=None):
+    """Token-level frame averaging, Eqs. (fa_equi) and (fa_inv).
+
+    Args:
+        vit: patch encoder ``(B, 3, H, W) -> (B, n*n, D)`` with ``.grid`` = n (frozen ViT f_theta).
+        top: ``(B, 3, H, W)`` float images.
+        u: group order |G|.
+        mask: apply the inscribed-disk mask before/after rotating (removes the corners that
+            45-degree rotations leave empty; rot90-invariant, so C_4 stays exact).
+        subset: stochastic frame averaging (future work in the paper): None = all of G;
+            an int m = m random elements (always including the identity is NOT enforced);
+            or an explicit list of elements.  Missing slots of z_eq are filled with the mean of
+            the sampled aligned tokens (an estimate), z_inv averages the sampled copies only.
+    Returns:
+        ``z_eq`` ``(B, N, D*u)``: D regular fields per token,
+        ``z_eq[b, i, d, k] = (1/u) f(h.x)[tau~(h)(i), d]`` with ``h = -k mod u`` -- the ViT
+        tokens of the image rotated by h, re-indexed by tau~(h^-1) (cyclic.align_all_tokens)
+        and lifted to the regular representation at slot h^-1 (rho_reg(h^-1) applied to the
+        token placed at slot 0).  ``z_eq(g.x) = A(g) z_eq(x)`` exactly when tau~ is a
+        homomorphism (u | 4), approximately for C_8 (the defect of App. "Equivariance Analysis").
+        ``z_inv`` ``(B, N, D)`` = mean_h f(h.x) (token-wise, unaligned, Eq. fa_inv): exactly invariant.
+    All |S| rotated copies go through the ViT in ONE batched call of B*|S| images.
+    """
+    if top.ndim != 4:
+        raise ValueError(f"frame_average expects top images (B, 3, H, W), got {tuple(top.shape)}")
+    n = int(vit.grid)
+    B = top.shape[0]
+    if subset is None:
+        elems = list(range(u))
+    elif isinstance(subset, int):
+        if not 1 <= subset <= u:
+            raise ValueError(f"stochastic frame averaging subset size must be in [1, {u}], got {subset}")
+        elems = sorted(torch.randperm(u, generator=generator)[:subset].tolist())
+    else:
+        elems = sorted({int(h) % u for h in subset})
+    xs = rotate_all(top, u, mask=mask)  # (B, u, 3, H, W)
+    if len(elems) < u:
+        xs = xs[:, elems]
+    f = vit(xs.flatten(0, 1))  # ONE batched call: (B*|S|, N, D)
+    N, D = f.shape[-2], f.shape[-1]
+    if N != n * n:
+        raise ValueError(f"patch encoder returned {N} tokens, expected grid {n}x{n} = {n * n}")
+    f = f.unflatten(0, (B, len(elems)))  # (B, |S|, N, D)
+    z_inv = f.mean(1)
+    if len(elems) == u:
+        aligned = align_all_tokens(f, n, u)  # aligned[:, h, i] = f_h[tau~(h)(i)]
+    else:
+        from cyclic import token_reassignment
+        tau = token_reassignment(n, u).to(f.device)  # (u, N)
+        idx = tau[elems]  # (|S|, N)
+        al = torch.gather(f, 2, idx[None, :, :, None].expand(B, -1, -1, D))
+        aligned = al.mean(1, keepdim=True).expand(B, u, N, D).clone()
+        aligned[:, elems] = al
+    k = torch.arange(u, device=f.device)
+    z_eq = aligned[:, (-k) % u]  # slot k holds h = -k  -> (B, u, N, D)
+    z_eq = z_eq.permute(0, 2, 3, 1).reshape(B, N, D * u) / u
+    return z_eq, z_inv
+
+
+class ResidualMLP(nn.Module):
+    """``x + W2 gelu(W1 x)`` (W2 zero-initialised: starts as the identity, so the frozen fusion
+    first sees the frame-averaged tokens it was pretrained on).  ``(..., d_in) -> (..., d_out)``
+    with a linear skip when the widths differ.  Used as psi_inv."""
+
+    def __init__(self, d_in: int, d_out: int, hidden: int | None = None):
+        super().__init__()
+        hidden = hidden or 2 * d_out
+        self.fc1, self.fc2 = nn.Linear(d_in, hidden), nn.Linear(hidden, d_out)
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+        self.skip = nn.Identity() if d_in == d_out else nn.Linear(d_in, d_out)
+
+    def forward(self, x):
+        return self.skip(x) + self.fc2(F.gelu(self.fc1(x)))
+
+
+class EquivariantAdapter(nn.Module):
+    """Equivariant Adapter, Eqs. (adapter_out), (adapter_inv_out), (adapter_full_out).
+
+    Inputs: ``z_eq`` ``(B, N, C*u)`` regular (psi_eq output), ``z_ctx`` ``(B, M, Dc)`` invariant
+    fused tokens with ``lang`` ``(B, M)`` bool marking the language tokens and ``valid``
+    ``(B, M)`` bool the non-padding ones.
+
+    * ``s_lang``, ``s_vis``: masked means of the language / visual (vision + wrist) tokens of
+      z_ctx (``(B, Dc)``); ``zbar_eq = mean_G(z_eq)`` ``(B, N, C)``;
+      ``alpha = sigmoid(W_gate [s_lang; s_vis; zbar_eq])`` ``(B, N, C)``, tiled over G;
+    * ``z_eq_out = alpha_reg * W_s(s_inv (x) 1_G) + (1 - alpha_reg) * W_g(z_eq)`` with
+      ``s_inv = (s_lang + s_vis)/2``, W_s trivial -> regular (the same function space as a
+      regular -> regular map applied to the constant field s_inv (x) 1_G) and W_g regular ->
+      regular: equivariant (Prop. adapter_equivariance);
+    * ``s_eq = mean_{N,G}(z_eq_out)`` ``(B, C)``; for every context token
+      ``z_out_i = beta_i * W_tok(z_ctx_i) + (1 - beta_i) * W_ctx(s_eq)``,
+      ``beta_i = sigmoid(W_gate_inv [z_ctx_i; s_eq])``: invariant (Eq. adapter_inv_out).
+
+    Returns ``(z_eq_out (B, N, C*u), z_inv_out (B, M, inv_dim))``: the concatenation
+    ``[z_eq_out; z_inv_out; z_lang_out]`` of Eq. adapter_full_out, with the invariant and
+    language tokens kept together (in z_ctx order) because they share a representation.
+    """
+
+    def __init__(self, fields: int, u: int, ctx_dim: int, inv_dim: int):
+        super().__init__()
+        self.fields, self.u, self.ctx_dim, self.inv_dim = fields, u, ctx_dim, inv_dim
+        self.pool = GroupPool(u)
+        self.W_gate = nn.Linear(2 * ctx_dim + fields, fields)
+        self.W_s = EquivariantLinear(Rep.trivial(u, ctx_dim), Rep.regular(u, fields))
+        self.W_g = RegularLinear(fields, fields, u)
+        self.W_tok = nn.Linear(ctx_dim, inv_dim)
+        self.W_ctx = nn.Linear(fields, inv_dim)
+        self.W_gate_inv = nn.Linear(ctx_dim + fields, inv_dim)
+
+    @staticmethod
+    def _masked_mean(x, m):
+        m = m.to(x.dtype)[..., None]
+        return (x * m).sum(1) / m.sum(1).clamp_min(1.0)
+
+    def forward(self, z_eq, z_ctx, lang, valid):
+        B, N, _ = z_eq.shape
+        s_lang = self._masked_mean(z_ctx, lang & valid)
+        s_vis = self._masked_mean(z_ctx, ~lang & valid)
+        zbar = self.pool(z_eq)  # (B, N, C)
+        alpha = torch.sigmoid(self.W_gate(torch.cat([s_lang[:, None].expand(B, N, -1),
+                                                     s_vis[:, None].expand(B, N, -1), zbar], -1)))
+        alpha = alpha.repeat_interleave(self.u, dim=-1)  # alpha (x) 1_G, field-major layout
+        s_inv = (s_lang + s_vis) / 2
+        sem = self.W_s(s_inv)[:, None]  # (B, 1, C*u), constant over G
+        z_eq_out = alpha * sem + (1 - alpha) * self.W_g(z_eq)
+        s_eq = self.pool(z_eq_out).mean(1)  # mean over N and G: (B, C)
+        M = z_ctx.shape[1]
+        se = s_eq[:, None].expand(B, M, -1)
+        beta = torch.sigmoid(self.W_gate_inv(torch.cat([z_ctx, se], -1)))
+        z_inv_out = beta * self.W_tok(z_ctx) + (1 - beta) * self.W_ctx(se)
+        return z_eq_out, z_inv_out
+
+
+class EquiPerceptor(nn.Module):
+    """EquiPerceptor: frame-averaged ViT streams -> projectors -> frozen fusion -> adapter.
+
+    ``forward(z_eq (B, N, D*u), z_inv (B, N, D), wrist (B, Nw, Dv), lang_ids (B, L), lang_mask
+    (B, L)) -> (eq (B, N, C*u), inv (B, M, inv_dim), inv_valid (B, M))`` with
+    ``M = N + Nw + L``.  z_eq / z_inv come from :func:`frame_average` (cacheable: they depend on
+    the frozen ViT only).  psi_inv: :class:`ResidualMLP` D -> fusion width (trainable; its
+    output goes through the frozen fusion transformer with the wrist and language tokens to give
+    z_ctx); psi_eq: ``EquivariantLinear(D x reg -> C x reg)`` (trainable).
+    """
+
+    def __init__(self, backbone, u: int, fields: int, inv_dim: int | None = None):
+        super().__init__()
+        self.u, self.fields, self.D, self.n = u, fields, backbone.vit_dim, backbone.grid
+        self.inv_dim = inv_dim or backbone.dim
+        self.psi_inv = ResidualMLP(self.D, backbone.dim)
+        self.psi_eq = EquivariantLinear(Rep.regular(u, self.D), Rep.regular(u, fields))
+        self.adapter = EquivariantAdapter(fields, u, backbone.dim, self.inv_dim)
+
+    def forward(self, backbone, z_eq, z_inv, wrist, lang_ids, lang_mask):
+        z_ctx = backbone.fuse(self.psi_inv(z_inv), wrist, lang_ids, lang_mask)
+        B, M, _ = z_ctx.shape
+        nv = z_inv.shape[1] + wrist.shape[1]
+        dev = z_ctx.device
+        lang = torch.zeros(B, M, dtype=torch.bool, device=dev)
+        lang[:, nv:] = True
+        valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), lang_mask.bool()], 1)
+        eq, inv = self.adapter(self.psi_eq(z_eq), z_ctx, lang, valid)
+        return eq, inv, valid

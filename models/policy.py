@@ -1,0 +1,411 @@
+"""The three policy variants of the paper behind one LeRobot-style interface.
+
+* ``"baseline"``  -- frozen backbone (plain ViT tokens, no frame averaging) -> psi (trainable
+  residual MLP) -> frozen fusion with wrist + language tokens -> GR00T-style DiT head
+  (:class:`models.baseline.BaselineDiT`).
+* ``"equiactor"`` -- the same backbone path, EquiActor with invariant context (Q/K trivial, V regular).
+* ``"equivla"``   -- EquiPerceptor (token-level frame averaging, projectors, Equivariant Adapter)
+  + EquiActor with equivariant context.
+
+``build_policy(variant, group_order, ...) -> Policy``.  Policy interface:
+
+* ``encode_frames(top, wrist) -> dict`` of per-frame features that depend on the frozen backbone
+  only (cacheable): equivla ``{"z_eq" (B, N, D*u), "z_inv" (B, N, D), "wrist" (B, Nw, D)}``,
+  baseline/equiactor ``{"tokens" (B, N, D), "wrist" (B, Nw, D)}``.
+* ``forward(batch) -> (loss, info)``: flow-matching loss, Eq. (flow_loss).
+* ``predict_action_chunk(obs, noise=None) -> (B, H, A)`` raw action units (Euler, K steps).
+* ``select_action(obs)`` with an action queue of ``n_action_steps``; ``reset()``.
+* ``fit_normalizer(states, actions)``; ``rotate_observation(obs, g)``; ``rotate_actions(a, g)``.
+
+Flow matching (GR00T N1.5): ``a_k = (1 - k) eps + k a`` (normalised actions), target ``a - eps``;
+flow time ``k = (s - b) / s`` with ``b ~ Beta(1.5, 1)`` and ``s = 0.999`` -- concentrated near
+k = 0, the noisy end; inference integrates ``k: 0 -> 1`` with ``flow_steps`` Euler steps.
+
+Images: ``top``/``wrist`` as uint8 ``(B, H, W, 3)`` (the sim's format) or float ``(B, 3, H, W)``
+in [0, 1].  The top image is multiplied by the inscribed-disk mask (``mask_top=True``) for every
+variant, so all variants see the same pixels.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from cyclic import Rep, circular_mask, rotate_image
+
+from .actor import ACTION_REPS, STATE_REP, EquiActor
+from .backbone import Backbone
+from .baseline import BaselineDiT
+from .normalize import Normalizer
+from .perceptor import EquiPerceptor, ResidualMLP, frame_average
+
+__all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_policy", "load_policy"]
+
+VARIANTS = ("baseline", "equiactor", "equivla")
+
+
+@dataclass
+class PolicyConfig:
+    """Everything needed to rebuild a policy (JSON-serialisable via ``dataclasses.asdict``)."""
+    variant: str = "equivla"
+    group_order: int = 8
+    control: str = "relative"
+    horizon: int = 16
+    fields: int = 16
+    depth: int = 4
+    heads: int = 4
+    flow_steps: int = 8
+    n_action_steps: int = 8
+    state_rep: str = STATE_REP
+    action_rep: str = ACTION_REPS["relative"]
+    cond_dim: int = 128
+    inv_dim: int = 0          # EquiPerceptor invariant-token width (0: the backbone's width)
+    mask_top: bool = True
+    fa_subset: int = 0        # stochastic frame averaging: 0 = all of G, m = m random elements
+    beta_alpha: float = 1.5
+    beta_beta: float = 1.0
+    beta_s: float = 0.999
+    backbone: dict = field(default_factory=dict)
+
+
+def _to_float_images(x, size: int, name: str) -> torch.Tensor:
+    """uint8 (B, H, W, 3) or float (B, 3, H, W) in [0, 1] -> float32 (B, 3, H, W)."""
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} image must be a numpy array or torch.Tensor, got {type(x).__name__}")
+    if x.ndim != 4:
+        raise ValueError(f"{name} images must be batched: uint8 (B, H, W, 3) or float (B, 3, H, W), got {tuple(x.shape)}")
+    if x.dtype == torch.uint8:
+        if x.shape[-1] != 3:
+            raise ValueError(f"{name} uint8 images must be (B, H, W, 3), got {tuple(x.shape)}")
+        x = x.permute(0, 3, 1, 2).float() / 255.0
+    elif x.is_floating_point():
+        if x.shape[1] != 3:
+            raise ValueError(f"{name} float images must be (B, 3, H, W) in [0, 1], got {tuple(x.shape)}")
+        x = x.float()
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} image contains NaN or inf")
+    else:
+        raise ValueError(f"{name} images must be uint8 or float, got dtype {x.dtype}")
+    if x.shape[-2:] != (size, size):
+        raise ValueError(f"{name} image size {tuple(x.shape[-2:])} does not match the backbone's {size}x{size}")
+    return x
+
+
+def _tensor(x, name, dtype=torch.float32):
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.asarray(x))
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be an array or tensor, got {type(x).__name__}")
+    x = x.to(dtype)
+    if x.is_floating_point() and not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+class Policy(nn.Module):
+    """A VLA policy (one of :data:`VARIANTS`); build with :func:`build_policy`."""
+
+    def __init__(self, config: PolicyConfig, backbone: Backbone):
+        super().__init__()
+        c = self.config = config
+        if c.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {c.variant!r}; expected one of {VARIANTS}")
+        if c.control not in ACTION_REPS:
+            raise ValueError(f"control must be one of {sorted(ACTION_REPS)}, got {c.control!r}")
+        self.variant, self.u = c.variant, int(c.group_order)
+        self.backbone = backbone.freeze()
+        self.state_rep, self.action_rep = Rep(c.state_rep, self.u), Rep(c.action_rep, self.u)
+        self.state_dim, self.action_dim = self.state_rep.dim, self.action_rep.dim
+        self.state_norm = Normalizer(self.state_rep, self.u)
+        self.action_norm = Normalizer(self.action_rep, self.u)
+        D, Dc = backbone.vit_dim, backbone.dim
+        common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
+        if c.variant == "equivla":
+            self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None)
+            self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
+                                   context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim, **common)
+        else:
+            self.psi = ResidualMLP(D, Dc)
+            if c.variant == "equiactor":
+                self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
+                                       context="invariant", ctx_dim=Dc, **common)
+            else:
+                self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
+                                         ctx_dim=Dc, **common)
+        self.register_buffer("_top_mask", circular_mask(backbone.image_size), persistent=False)
+        self._queue = deque()
+
+    # ------------------------------------------------------------------ features
+    @torch.no_grad()
+    def encode_frames(self, top, wrist, subset=None, generator=None) -> dict:
+        """Per-frame features of the frozen backbone (cacheable; see module docstring)."""
+        size = self.backbone.image_size
+        top = _to_float_images(top, size, "top").to(self._top_mask.device)
+        wrist = _to_float_images(wrist, size, "wrist").to(self._top_mask.device)
+        if top.shape[0] != wrist.shape[0]:
+            raise ValueError(f"top and wrist batch sizes differ: {top.shape[0]} vs {wrist.shape[0]}")
+        out = {"wrist": self.backbone.wrist_tokens(wrist)}
+        if self.variant == "equivla":
+            subset = subset if subset is not None else (self.config.fa_subset or None)
+            out["z_eq"], out["z_inv"] = frame_average(self.backbone.vit, top, self.u, mask=self.config.mask_top,
+                                                      subset=subset, generator=generator)
+        else:
+            if self.config.mask_top:
+                top = top * self._top_mask
+            out["tokens"] = self.backbone.vit(top)
+        return out
+
+    def _check_features(self, f: dict, B: int):
+        bb = self.backbone
+        N, D = bb.num_tokens, bb.vit_dim
+        need = ("z_eq", "z_inv", "wrist") if self.variant == "equivla" else ("tokens", "wrist")
+        for k in need:
+            if k not in f:
+                raise ValueError(f"features for variant {self.variant!r} need key {k!r}, got {sorted(f)}")
+            t = f[k]
+            if not isinstance(t, torch.Tensor) or t.ndim != 3 or t.shape[0] != B:
+                raise ValueError(f"feature {k!r} must be a (B={B}, tokens, dim) tensor, got {tuple(getattr(t, 'shape', ()))}")
+            if not torch.isfinite(t).all():
+                raise ValueError(f"feature {k!r} contains NaN or inf")
+        if self.variant == "equivla":
+            z = f["z_eq"]
+            if z.shape[1] != N:
+                raise ValueError(f"z_eq has {z.shape[1]} tokens, the backbone grid {bb.grid}x{bb.grid} gives {N}")
+            if z.shape[-1] != D * self.u:
+                uf = z.shape[-1] / D
+                raise ValueError(f"group order mismatch: z_eq has width {z.shape[-1]} = {D} x {uf:g}, i.e. features for "
+                                 f"C_{uf:g}, but this policy is built for C_{self.u} (width {D * self.u})")
+            if f["z_inv"].shape[1:] != (N, D):
+                raise ValueError(f"z_inv must be (B, {N}, {D}), got {tuple(f['z_inv'].shape)}")
+        elif f["tokens"].shape[1:] != (N, D):
+            raise ValueError(f"tokens must be (B, {N}, {D}) (grid {bb.grid}x{bb.grid}), got {tuple(f['tokens'].shape)}")
+        nw = bb.wrist_grid ** 2
+        if f["wrist"].shape[1:] != (nw, D):
+            raise ValueError(f"wrist tokens must be (B, {nw}, {D}), got {tuple(f['wrist'].shape)}")
+
+    def context(self, features: dict, instruction, B: int):
+        """Context for the action head: ``(ctx, ctx_mask, inv_ctx, inv_mask)`` (gradients flow
+        through the frozen fusion into psi / psi_inv)."""
+        if isinstance(instruction, str):
+            instruction = [instruction] * B
+        if len(instruction) != B:
+            raise ValueError(f"got {len(instruction)} instructions for a batch of {B}")
+        self._check_features(features, B)
+        dev = self._top_mask.device
+        ids, mask = self.backbone.encode_text(list(instruction))
+        ids, mask = ids.to(dev), mask.to(dev)
+        if self.variant == "equivla":
+            eq, inv, valid = self.perceptor(self.backbone, features["z_eq"], features["z_inv"], features["wrist"], ids, mask)
+            return eq, None, inv, valid
+        z = self.backbone.fuse(self.psi(features["tokens"]), features["wrist"], ids, mask)
+        nv = features["tokens"].shape[1] + features["wrist"].shape[1]
+        valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), mask], 1)
+        return z, valid, None, None
+
+    def _features_from(self, batch: dict, B: int) -> dict:
+        if "features" in batch and batch["features"] is not None:
+            return batch["features"]
+        if "top" not in batch or "wrist" not in batch:
+            raise ValueError("batch needs either 'features' (from encode_frames) or raw 'top' and 'wrist' images")
+        top, wrist = batch["top"], batch["wrist"]
+        if isinstance(top, (np.ndarray, torch.Tensor)) and top.ndim == 5:  # (B, T=1, ...) obs windows
+            top, wrist = top[:, -1], wrist[:, -1]
+        return self.encode_frames(top, wrist)
+
+    def _state(self, state, B=None):
+        s = _tensor(state, "state")
+        if s.ndim != 2 or s.shape[-1] != self.state_dim:
+            raise ValueError(f"state must be (B, {self.state_dim}) for rep {self.state_rep}, got {tuple(s.shape)}")
+        if B is not None and s.shape[0] != B:
+            raise ValueError(f"state batch {s.shape[0]} != {B}")
+        return s.to(self._top_mask.device)
+
+    def _check_fitted(self):
+        if not bool(self.action_norm.fitted) or not bool(self.state_norm.fitted):
+            raise ValueError("normaliser not fitted: call policy.fit_normalizer(states, actions) first")
+
+    # ------------------------------------------------------------------ training
+    def sample_flow_time(self, B, generator=None, device=None):
+        c = self.config
+        b = torch.distributions.Beta(torch.tensor(c.beta_alpha), torch.tensor(c.beta_beta)).sample((B,))
+        return ((c.beta_s - b) / c.beta_s).clamp(0.0, 1.0).to(device)
+
+    def forward(self, batch: dict):
+        """Flow-matching loss, Eq. (flow_loss): ``E || v(a_k, k, z, s) - (a - eps) ||^2`` (mean
+        over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``."""
+        self._check_fitted()
+        a = _tensor(batch["actions"], "actions").to(self._top_mask.device)
+        if a.ndim != 3 or a.shape[1:] != (self.config.horizon, self.action_dim):
+            raise ValueError(f"actions must be (B, {self.config.horizon}, {self.action_dim}) for rep {self.action_rep}, "
+                             f"got {tuple(a.shape)}")
+        B = a.shape[0]
+        s = self.state_norm.normalize(self._state(batch["state"], B))
+        feats = self._features_from(batch, B)
+        ctx, cmask, inv, imask = self.context(feats, batch["instruction"], B)
+        an = self.action_norm.normalize(a)
+        eps = torch.randn_like(an)
+        k = self.sample_flow_time(B, device=an.device)
+        ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
+        v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask)
+        err = (v - (an - eps)) ** 2
+        if batch.get("action_pad") is not None:
+            w = (~_tensor(batch["action_pad"], "action_pad", torch.bool).to(err.device))[..., None].float()
+            loss = (err * w).sum() / (w.sum() * self.action_dim).clamp_min(1.0)
+        else:
+            loss = err.mean()
+        return loss, {"loss": float(loss.detach())}
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict, noise=None, features=None) -> torch.Tensor:
+        """Action chunk ``(B, H, A)`` in raw units; ``noise`` ``(B, H, A)`` normalised-space
+        initial sample (default randn); Euler integration of k: 0 -> 1 in ``flow_steps`` steps."""
+        self._check_fitted()
+        s = self._state(obs["state"])
+        B = s.shape[0]
+        feats = features if features is not None else self._features_from(obs, B)
+        ctx, cmask, inv, imask = self.context(feats, obs["instruction"], B)
+        ctx, cmask = self.actor.prepare_context(ctx, cmask, inv, imask)
+        sn = self.state_norm.normalize(s)
+        H, A = self.config.horizon, self.action_dim
+        if noise is None:
+            x = torch.randn(B, H, A, device=s.device)
+        else:
+            x = _tensor(noise, "noise").to(s.device)
+            if x.shape != (B, H, A):
+                raise ValueError(f"noise must be (B={B}, {H}, {A}), got {tuple(x.shape)}")
+        K = self.config.flow_steps
+        for i in range(K):
+            k = torch.full((B,), i / K, device=s.device)
+            x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn) / K
+        return self.action_norm.unnormalize(x)
+
+    def reset(self):
+        self._queue.clear()
+
+    @torch.no_grad()
+    def select_action(self, obs: dict) -> torch.Tensor:
+        """Next action ``(B, A)`` (or ``(A,)`` for an unbatched obs); re-plans every
+        ``n_action_steps`` steps from :meth:`predict_action_chunk`."""
+        single = np.ndim(obs["state"]) == 1
+        if single:
+            obs = {"top": np.asarray(obs["top"])[None], "wrist": np.asarray(obs["wrist"])[None],
+                   "state": np.asarray(obs["state"])[None], "instruction": [obs["instruction"]]}
+        if not self._queue:
+            chunk = self.predict_action_chunk(obs)
+            for t in range(min(self.config.n_action_steps, chunk.shape[1])):
+                self._queue.append(chunk[:, t])
+        a = self._queue.popleft()
+        return a[0] if single else a
+
+    # ------------------------------------------------------------------ normalisation and symmetry
+    def fit_normalizer(self, states, actions):
+        """Fit the state/action normalisers (buffers) from dataset arrays ``(N, S)``, ``(N, A)``."""
+        self.state_norm.fit(_tensor(states, "states").reshape(-1, self.state_dim))
+        self.action_norm.fit(_tensor(actions, "actions").reshape(-1, self.action_dim))
+        return self
+
+    def rotate_observation(self, obs: dict, g: int) -> dict:
+        """``g . o``: top image rotated by g (exact rot90 for multiples of 90 degrees), state by
+        ``state_rep``, wrist image and instruction unchanged."""
+        out = dict(obs)
+        top = obs["top"]
+        t = torch.from_numpy(np.ascontiguousarray(top)) if isinstance(top, np.ndarray) else top
+        if t.dtype == torch.uint8:
+            t = rotate_image(t.movedim(-1, -3), g, self.u).movedim(-3, -1)
+        else:
+            t = rotate_image(t, g, self.u)
+        out["top"] = t.numpy() if isinstance(top, np.ndarray) else t
+        s = _tensor(obs["state"], "state")
+        out["state"] = self.state_rep.act(g, s)
+        out.pop("features", None)
+        return out
+
+    def rotate_actions(self, a, g: int) -> torch.Tensor:
+        """``rho_a(g) a`` per horizon step, ``(..., A)`` (commutes with the normaliser)."""
+        return self.action_rep.act(g, _tensor(a, "actions"))
+
+    def num_parameters(self) -> dict:
+        tr = sum(p.numel() for p in self.parameters() if p.requires_grad)
+        fr = sum(p.numel() for p in self.backbone.parameters())
+        return {"trainable": tr, "frozen": fr}
+
+
+def build_policy(variant: str = "equivla", group_order: int = 8, control: str = "relative", backbone=None,
+                 horizon: int = 16, fields: int = 16, depth: int = 4, heads: int = 4, flow_steps: int = 8,
+                 n_action_steps: int = 8, state_rep: str = STATE_REP, action_rep: str | None = None, **kw) -> Policy:
+    """Build one of the three variants.  ``backbone``: a :class:`Backbone`, a path to a saved one,
+    or None (a randomly initialised default Backbone -- for tests only).  Extra keyword arguments
+    go to :class:`PolicyConfig` (``cond_dim``, ``inv_dim``, ``mask_top``, ``fa_subset``, ...);
+    ``backbone_kwargs`` configures the default random backbone.
+
+    >>> p = build_policy("equiactor", 4, fields=2, depth=1, heads=1, horizon=4,
+    ...                  backbone_kwargs=dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2))
+    >>> p.variant, p.u, p.config.action_rep
+    ('equiactor', 4, '1xR1 + 3x0')
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+    if control not in ACTION_REPS:
+        raise ValueError(f"control must be one of {sorted(ACTION_REPS)}, got {control!r}")
+    bkw = kw.pop("backbone_kwargs", None) or {}
+    if backbone is None:
+        backbone = Backbone(**bkw)
+    elif isinstance(backbone, (str, os.PathLike)):
+        backbone = Backbone.load(backbone)
+    cfg = PolicyConfig(variant=variant, group_order=int(group_order), control=control, horizon=horizon, fields=fields,
+                       depth=depth, heads=heads, flow_steps=flow_steps, n_action_steps=n_action_steps,
+                       state_rep=state_rep, action_rep=action_rep or ACTION_REPS[control],
+                       backbone=backbone.config(), **kw)
+    return Policy(cfg, backbone)
+
+
+def save_policy(policy: Policy, path) -> None:
+    """``path`` (safetensors: all weights incl. the frozen backbone and normaliser buffers) with
+    the config in its metadata; written atomically."""
+    from safetensors.torch import save_file
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={"config": json.dumps(dataclasses.asdict(policy.config))})
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_policy(path) -> Policy:
+    """Inverse of :func:`save_policy` (default TinyViT backbones only)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"policy checkpoint not found: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            cfg = json.loads((f.metadata() or {})["config"])
+        sd = load_file(str(path))
+    except Exception as e:
+        raise ValueError(f"policy checkpoint {path} is corrupt or has no config: {e}") from e
+    b = cfg["backbone"]
+    from .backbone import TinyViT
+    bb = Backbone(vit=TinyViT(**b["vit"]), dim=b["dim"], fusion_depth=b["fusion_depth"], heads=b["heads"],
+                  max_len=b["max_len"], wrist_grid=b["wrist_grid"])
+    p = Policy(PolicyConfig(**cfg), bb)
+    p.load_state_dict(sd)
+    return p

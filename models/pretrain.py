@@ -1,0 +1,185 @@
+"""In-project pretraining of the frozen backbone on simulator frames.
+
+``python -m models.pretrain --data DIR [DIR ...] --steps 1000 --batch 32 --out runs/backbone.safetensors``
+
+Objectives (summed), on batches of (top, wrist, instruction, focus_xy) frames:
+
+* masked-patch reconstruction (MAE-style, pixels of the masked patches from the ViT tokens
+  with a linear head) on top and wrist images, ``mask_ratio`` of the patches replaced by the
+  ViT's mask token;
+* grounding on the fused tokens: the clean top tokens, the wrist tokens and the instruction go
+  through the fusion transformer; a head scores every top-image token for "the object to move"
+  and "the destination", a soft-argmax over the patch-centre grid and a learned affine map give
+  ``focus_xy`` (2, 2) (privileged object xy, from the sim), regressed with MSE.
+
+Top frames are rotated by a random element of C_8 (inscribed-disk mask, as the frame-averaged
+perceptor sees them) and ``focus_xy`` is rotated consistently (rho_1).  The heads are discarded;
+the :class:`models.backbone.Backbone` is saved as safetensors + JSON config.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cyclic import patch_centers, rotate_all
+
+from .backbone import Backbone
+
+__all__ = ["pretrain_backbone", "PretrainHeads", "main"]
+
+
+class PretrainHeads(nn.Module):
+    """Pixel decoder (token -> patch pixels) and grounding head (fused token -> 2 logits)."""
+
+    def __init__(self, bb: Backbone, patch: int):
+        super().__init__()
+        self.recon = nn.Linear(bb.vit_dim, 3 * patch * patch)
+        self.ground = nn.Sequential(nn.Linear(bb.dim, bb.dim), nn.GELU(), nn.Linear(bb.dim, 2))
+        self.affine = nn.Linear(2, 2)
+        self.register_buffer("centers", patch_centers(bb.grid).float() / (bb.grid / 2))  # (N, 2) x right, y up
+
+    def grounding(self, fused_vision):  # (B, N, D) -> (B, 2, 2)
+        w = self.ground(fused_vision).softmax(dim=1)  # (B, N, 2)
+        xy = torch.einsum("bnk,nc->bkc", w, self.centers)
+        return self.affine(xy)
+
+
+def _patchify(x, p):  # (B, 3, H, W) -> (B, N, 3*p*p), row-major tokens
+    B, C, H, W = x.shape
+    return x.reshape(B, C, H // p, p, W // p, p).permute(0, 2, 4, 1, 3, 5).reshape(B, (H // p) * (W // p), C * p * p)
+
+
+def _frame_instructions(frames: dict, n: int) -> list:
+    if "instruction" in frames:
+        ins = list(frames["instruction"])
+    elif "instructions" in frames and "frame_episode" in frames:
+        ins = [frames["instructions"][int(e)] for e in frames["frame_episode"]]
+    else:
+        ins = [""] * n
+    if len(ins) != n:
+        raise ValueError(f"got {len(ins)} instructions for {n} frames")
+    return ins
+
+
+def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int = 32, lr: float = 1e-3,
+                      mask_ratio: float = 0.5, group_order: int = 8, backbone: Backbone | None = None,
+                      log_every: int = 50, log=print, ground_weight: float = 1.0, bf16: bool = False, **backbone_kwargs):
+    """Pretrain a :class:`Backbone` on simulator frames and return it (unfrozen; the caller saves).
+
+    Args:
+        frames: ``top`` (N, H, W, 3) uint8, ``wrist`` (N, H, W, 3) uint8, ``focus_xy`` (N, 2, 2),
+            and ``instruction`` (N strings) or ``instructions`` (E) + ``frame_episode`` (N)
+            (the layout of ``sim.data.DemoDataset.frames()`` plus its ``.instructions``).
+        steps, seed, batch, lr: optimisation (AdamW, cosine decay, 50 warm-up steps).
+        mask_ratio: fraction of masked patches for reconstruction.
+        bf16: bfloat16 autocast on CPU (measured slower than fp32 for this small model here).
+        group_order: rotation augmentation of the top frames over C_u (default C_8).
+        backbone: start from this backbone (default: ``Backbone(**backbone_kwargs)``).
+    Returns:
+        the trained Backbone; ``backbone.pretrain_log`` holds the loss curve (list of dicts).
+    """
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    top = torch.as_tensor(np.asarray(frames["top"]))
+    wrist = torch.as_tensor(np.asarray(frames["wrist"]))
+    focus = torch.as_tensor(np.asarray(frames["focus_xy"]), dtype=torch.float32)
+    N = top.shape[0]
+    if top.ndim != 4 or top.shape[-1] != 3 or top.dtype != torch.uint8:
+        raise ValueError(f"frames['top'] must be uint8 (N, H, W, 3), got {tuple(top.shape)} {top.dtype}")
+    if wrist.shape != top.shape or focus.shape != (N, 2, 2):
+        raise ValueError(f"frames: wrist {tuple(wrist.shape)} must match top {tuple(top.shape)}, focus_xy must be (N, 2, 2)")
+    if not torch.isfinite(focus).all():
+        raise ValueError("frames['focus_xy'] contains NaN or inf")
+    instr = _frame_instructions(frames, N)
+    if backbone is None:
+        backbone_kwargs.setdefault("image_size", top.shape[1])
+        backbone = Backbone(**backbone_kwargs)
+    bb = backbone.train()
+    if top.shape[1] != bb.image_size:
+        raise ValueError(f"frames are {top.shape[1]}x{top.shape[2]}, the backbone expects {bb.image_size}x{bb.image_size}")
+    p = bb.image_size // bb.grid
+    heads = PretrainHeads(bb, p)
+    focus_scale = float(focus.reshape(-1, 2).norm(dim=1).max().clamp_min(1e-6))
+    params = list(bb.parameters()) + list(heads.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.05)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1))))
+    u, n = group_order, bb.grid
+    curve, t0, run = [], time.time(), {"rec": 0.0, "ground": 0.0, "n": 0}
+    for step in range(steps):
+        idx = torch.randint(0, N, (batch,), generator=g)
+        x = top[idx].permute(0, 3, 1, 2).float() / 255.0
+        w = wrist[idx].permute(0, 3, 1, 2).float() / 255.0
+        h = torch.randint(0, u, (batch,), generator=g)
+        x = rotate_all(x, u, mask=True)[torch.arange(batch), h]  # random C_u rotation, disk-masked
+        th = 2 * math.pi * h.float() / u
+        R = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
+        fxy = torch.einsum("bij,bkj->bki", R, focus[idx]) / focus_scale  # (B, 2, 2), rotated
+        r = max(1, batch // 2)  # reconstruction on half of the batch (top and wrist), grounding on all
+        pm = torch.rand(2 * r, n * n, generator=g) < mask_ratio
+        imgs = torch.cat([x[:r], w[:r], x, w])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            tok = bb.vit(imgs, patch_mask=torch.cat([pm, torch.zeros(2 * batch, n * n, dtype=torch.bool)]))
+            rec = heads.recon(tok[:2 * r]).float()
+            clean_top, clean_w = tok[2 * r:2 * r + batch], tok[2 * r + batch:]
+            wt = F.adaptive_avg_pool2d(clean_w.transpose(1, 2).reshape(batch, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
+            ids, lm = bb.encode_text([instr[i] for i in idx.tolist()])
+            fused = bb.fuse(bb.in_proj(clean_top), wt, ids, lm)
+            pred = heads.grounding(fused[:, :n * n]).float()
+        target = _patchify(torch.cat([x[:r], w[:r]]), p)
+        rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
+        g_loss = F.mse_loss(pred, fxy)
+        loss = rec_loss + ground_weight * g_loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        run["rec"] += float(rec_loss.detach()); run["ground"] += float(g_loss.detach()); run["n"] += 1
+        if (step + 1) % log_every == 0 or step == steps - 1:
+            row = {"step": step + 1, "rec": run["rec"] / run["n"], "ground": run["ground"] / run["n"],
+                   "ground_rmse_m": math.sqrt(run["ground"] / run["n"]) * focus_scale, "time_s": time.time() - t0}
+            curve.append(row)
+            if log:
+                log(json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in row.items()}))
+            run = {"rec": 0.0, "ground": 0.0, "n": 0}
+    bb.eval()
+    bb.pretrain_log = curve
+    return bb
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m models.pretrain", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", nargs="+", required=True, help="sim dataset directories (sim.data.DemoDataset)")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", required=True, help="output .safetensors path (config in PATH.json)")
+    ap.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from sim.data import DemoDataset
+    ds = DemoDataset(args.data)
+    frames = dict(top=ds.top, wrist=ds.wrist, focus_xy=ds.focus_xy, instructions=ds.instructions,
+                  frame_episode=ds.frame_episode)
+    print(f"pretraining on {len(ds)} frames from {ds.num_episodes} episodes")
+    bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
+                           image_size=int(ds.top.shape[1]))
+    bb.save(args.out)
+    with open(args.out + ".log.json", "w") as f:
+        json.dump(bb.pretrain_log, f)
+    print(f"saved {args.out} (fingerprint {bb.fingerprint()[:16]})")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

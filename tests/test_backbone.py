@@ -1,0 +1,87 @@
+"""Backbone: tokenizer, save/load, fingerprint, freezing, pretraining (tiny)."""
+import numpy as np
+import pytest
+import torch
+
+from models.backbone import Backbone, Tokenizer, TinyViT
+from models.pretrain import pretrain_backbone
+
+BK = dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
+
+
+def test_tokenizer():
+    tok = Tokenizer(max_len=8)
+    ids, mask = tok.encode(["Put the RED block, on the blue pad.", "", "qwerty uiop"])
+    assert ids.shape == (3, 8) and mask.dtype == torch.bool
+    assert mask[0].sum() == 8 and mask[1].sum() == 1 and mask[2].sum() == 2
+    assert (ids[2, :2] == tok.unk_id).all() and ids[0, 0] == tok.index["put"]
+    assert ids[0, 2] == tok.index["red"]
+
+
+def test_shapes_and_grid():
+    bb = Backbone(**BK)
+    x = torch.rand(2, 3, 32, 32)
+    assert bb.vit(x).shape == (2, 64, 16) and bb.grid == 8
+    w = bb.wrist_tokens(x)
+    assert w.shape == (2, 16, 16)
+    ids, m = bb.encode_text(["put the red block on the blue pad"] * 2)
+    assert bb.fuse(bb.vit(x), w, ids, m).shape == (2, 64 + 16 + 16, 16)
+    with pytest.raises(ValueError, match="32"):
+        bb.vit(torch.rand(2, 3, 40, 40))
+
+
+def test_save_load_fingerprint(tmp_path):
+    bb = Backbone(**BK)
+    path = tmp_path / "bb.safetensors"
+    bb.save(path)
+    assert (tmp_path / "bb.safetensors.json").is_file()
+    bb2 = Backbone.load(path)
+    assert bb2.fingerprint() == bb.fingerprint()
+    x = torch.rand(1, 3, 32, 32)
+    torch.testing.assert_close(bb2.vit(x), bb.vit(x))
+    with pytest.raises(FileNotFoundError):
+        Backbone.load(tmp_path / "missing.safetensors")
+    (tmp_path / "bad.safetensors").write_bytes(b"not a safetensors file at all")
+    with pytest.raises(ValueError, match="corrupt"):
+        Backbone.load(tmp_path / "bad.safetensors")
+    bb3 = Backbone(**BK)
+    assert bb3.fingerprint() != bb.fingerprint()
+
+
+def test_freeze():
+    bb = Backbone(**BK).freeze()
+    assert all(not p.requires_grad for p in bb.parameters())
+    bb.train()
+    assert not bb.training
+
+
+def test_custom_patch_encoder_plugs_in():
+    class Enc(torch.nn.Module):  # any (B,3,H,W) -> (B, n*n, D) module with .grid/.dim/.image_size
+        grid, dim, image_size = 4, 12, 16
+        def __init__(self):
+            super().__init__(); self.c = torch.nn.Conv2d(3, 12, 4, 4)
+        def forward(self, x):
+            return self.c(x).flatten(2).transpose(1, 2)
+    from models.policy import build_policy
+    p = build_policy("equivla", 4, backbone=Backbone(vit=Enc(), dim=16, heads=2), fields=2, depth=1, heads=1, horizon=4)
+    p.fit_normalizer(torch.randn(10, 6), torch.randn(10, 5))
+    obs = dict(top=torch.rand(2, 3, 16, 16), wrist=torch.rand(2, 3, 16, 16), state=torch.randn(2, 6), instruction=["a", "b"])
+    assert p.predict_action_chunk(obs).shape == (2, 4, 5)
+
+
+def test_pretrain_tiny_decreases_loss(tmp_path):
+    rng = np.random.default_rng(0)
+    N = 40
+    top = np.zeros((N, 32, 32, 3), np.uint8)
+    focus = rng.uniform(-0.3, 0.3, (N, 2, 2)).astype(np.float32)
+    for i in range(N):  # a bright square at the focus position -> learnable grounding
+        c = ((focus[i, 0] / 0.3) * 10 + 16).astype(int)
+        top[i, 32 - c[1] - 2: 32 - c[1] + 2, c[0] - 2:c[0] + 2] = 255
+    frames = dict(top=top, wrist=top.copy(), focus_xy=focus, instruction=["put the red block on the blue pad"] * N)
+    bb = pretrain_backbone(frames, steps=30, batch=8, log_every=10, log=None, **BK)
+    log = bb.pretrain_log
+    assert len(log) == 3 and log[-1]["rec"] < log[0]["rec"]
+    bb.save(tmp_path / "bb.safetensors")
+    assert Backbone.load(tmp_path / "bb.safetensors").fingerprint() == bb.fingerprint()
+    with pytest.raises(ValueError, match="focus_xy"):
+        pretrain_backbone(dict(frames, focus_xy=focus[:, :1]), steps=1, **BK)
