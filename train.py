@@ -44,7 +44,7 @@ class Config:
     episodes: int = 100               # demonstrations collected per task when missing
     data_dir: str = "data"            # datasets live in DATA_DIR/<task>
     backbone: str = "checkpoints/backbone.safetensors"  # frozen backbone (pretrained if missing)
-    pretrain_steps: int = 1500
+    pretrain_steps: int = 1000
     cache_dir: str = "cache"          # frozen-backbone features, keyed by weights + data
     steps: int = 3000
     batch_size: int = 64
