@@ -46,7 +46,8 @@ def load_policy(run: str | Path, device="cpu"):
     backbone.freeze()
     policy = build_policy(cfg["variant"], group_order=cfg["group_order"], control=cfg["control"], backbone=backbone,
                           horizon=cfg["horizon"], fields=cfg["fields"], depth=cfg["depth"], heads=cfg["heads"],
-                          flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"])
+                          flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
+                          context_pos=meta.get("policy_config", {}).get("context_pos", False))
     policy.load_state_dict(load_file(str(weights)))
     policy.to(device).eval()
     policy.run_config = cfg

@@ -286,6 +286,9 @@ def load_checkpoint(cfg: Config, model, opt) -> int:
     old = state["config"]
     bad = [f"{k}: checkpoint has {old.get(k)!r}, this run asks for {getattr(cfg, k)!r}"
            for k in ARCH_KEYS if old.get(k) != getattr(cfg, k)]
+    now = json.loads(json.dumps(dataclasses.asdict(model.config)))  # compare in JSON form
+    bad += [f"policy {k}: checkpoint has {v!r}, this run builds {now.get(k)!r}"
+            for k, v in state.get("policy_config", {}).items() if now.get(k) != v]
     if bad:
         raise SystemExit(f"refusing to resume from {d}: incompatible configuration\n  " + "\n  ".join(bad))
     for name in ("model.safetensors", "optim.safetensors"):

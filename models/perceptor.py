@@ -14,7 +14,34 @@ from torch import nn
 
 from cyclic import EquivariantLinear, GroupPool, Rep, RegularLinear, align_all_tokens, rotate_all
 
-__all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens"]
+__all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens",
+           "patch_position_features", "POSITION_REP"]
+
+#: representation of :func:`patch_position_features` (per token, in vector order)
+POSITION_REP = "1xR1 + 1xR2 + 1xR3 + 4x0"
+
+
+def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
+    """Polar Fourier features of the n x n patch centres, ``(N, 10)``, rep :data:`POSITION_REP`.
+
+    With p_i the centre of token i (``cyclic.patch_centers``, x right, y up) scaled by 2/n,
+    r = |p| and phi = atan2(y, x): ``[r cos phi, r sin phi, r cos 2phi, r sin 2phi, r cos 3phi,
+    r sin 3phi, r, r^2, cos(pi r), sin(pi r)]``.  Rotating the grid by theta maps the block at
+    frequency k to R(k theta) of itself (an ``Rk`` block) and leaves the radial features
+    unchanged, so an equivariant linear map from this rep to regular fields is an
+    *equivariant position embedding*: the embedding of the token at tau(g)(i) equals
+    rho_reg(g) times the embedding of token i -- exactly when tau is exact (C_4), up to the
+    grid's discretisation otherwise.  The actor's cross-attention is permutation-invariant
+    over context tokens, so without it a token's position is only as recoverable as the frozen
+    ViT keeps it in the features.
+    """
+    from cyclic import patch_centers
+    p = patch_centers(n).double() / (n / 2.0)
+    r = p.norm(dim=1)
+    phi = torch.atan2(p[:, 1], p[:, 0])
+    cols = [r * torch.cos(phi), r * torch.sin(phi), r * torch.cos(2 * phi), r * torch.sin(2 * phi),
+            r * torch.cos(3 * phi), r * torch.sin(3 * phi), r, r ** 2, torch.cos(torch.pi * r), torch.sin(torch.pi * r)]
+    return torch.stack(cols, dim=1).to(dtype)
 
 
 def act_tokens(z: torch.Tensor, g: int, u: int, n: int) -> torch.Tensor:

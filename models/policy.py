@@ -40,13 +40,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from cyclic import Rep, circular_mask, rotate_image
+from cyclic import EquivariantLinear, Rep, circular_mask, rotate_image
 
 from .actor import ACTION_REPS, STATE_REP, EquiActor
 from .backbone import Backbone
 from .baseline import BaselineDiT
 from .normalize import Normalizer
-from .perceptor import EquiPerceptor, ResidualMLP, frame_average
+from .perceptor import POSITION_REP, EquiPerceptor, ResidualMLP, frame_average, patch_position_features
 
 __all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_policy", "load_policy"]
 
@@ -75,6 +75,7 @@ class PolicyConfig:
     beta_beta: float = 1.0
     beta_s: float = 0.999
     backbone: dict = field(default_factory=dict)
+    context_pos: bool = True  # add a (equivariant, for EquiVLA) position embedding to the visual context tokens
 
 
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
@@ -143,6 +144,14 @@ class Policy(nn.Module):
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
                                          ctx_dim=Dc, **common)
+        if c.context_pos:
+            # position of each top-image context token (patch_position_features): equivariant
+            # (rep POSITION_REP -> regular fields) for EquiVLA, a plain linear map otherwise.
+            self.register_buffer("_pos_feats", patch_position_features(backbone.grid), persistent=False)
+            if c.variant == "equivla":
+                self.ctx_pos = EquivariantLinear(Rep(POSITION_REP, self.u), Rep.regular(self.u, c.fields), bias=False)
+            else:
+                self.ctx_pos = nn.Linear(self._pos_feats.shape[1], Dc, bias=False)
         self.register_buffer("_top_mask", circular_mask(backbone.image_size), persistent=False)
         self._queue = deque()
 
@@ -207,8 +216,13 @@ class Policy(nn.Module):
         ids, mask = ids.to(dev), mask.to(dev)
         if self.variant == "equivla":
             eq, inv, valid = self.perceptor(self.backbone, features["z_eq"], features["z_inv"], features["wrist"], ids, mask)
+            if self.config.context_pos:
+                eq = eq + self.ctx_pos(self._pos_feats)[None]
             return eq, None, inv, valid
         z = self.backbone.fuse(self.psi(features["tokens"]), features["wrist"], ids, mask)
+        if self.config.context_pos:
+            N = features["tokens"].shape[1]
+            z = torch.cat([z[:, :N] + self.ctx_pos(self._pos_feats)[None], z[:, N:]], dim=1)
         nv = features["tokens"].shape[1] + features["wrist"].shape[1]
         valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), mask], 1)
         return z, valid, None, None

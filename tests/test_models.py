@@ -205,3 +205,17 @@ def test_normalizer_equivariance(spec):
     if spec == SREP:
         assert torch.all(nz.scale[3:5] == 1) and torch.all(nz.offset[3:5] == 0)  # cos/sin left as is
         assert nz.scale[0] == nz.scale[1] and nz.offset[0] == 0
+
+
+def test_patch_position_features_equivariant():
+    """The context position embedding's features transform by POSITION_REP under tau(g) (exact for C_4)."""
+    from cyclic import Rep, rotate_tokens
+    from models.perceptor import POSITION_REP, patch_position_features
+    for n in (3, 4, 8):
+        f = patch_position_features(n, torch.float64)
+        rep = Rep(POSITION_REP, 4)
+        for g in range(4):
+            # A(g) E = E: carrying token j's features to position tau(g)(j) and rotating them by
+            # rho(g) reproduces the table, i.e. f[tau(g) j] = rho(g) f[j]
+            moved = rotate_tokens(f, n, 4, g)
+            torch.testing.assert_close(rep.act(g, moved), f, atol=1e-12, rtol=0)
