@@ -1,0 +1,54 @@
+"""Open-loop diagnosis of a trained policy on demonstration frames; prints one JSON object.
+
+    python3 bench/diagnose_policy.py --run runs/default --data data/pick_place-relative [--data-fraction 1.0]
+
+For a sample of frames it predicts action chunks (mean of ``--samples`` flow samples) and
+compares them with the demonstrated chunks: mean absolute error per action dimension next to
+the error of the best constant (the mean action), and, on frames where the expert moves
+(|dxy| > 1 cm), the cosine similarity between predicted and demonstrated xy motion of the
+first action (1 = perfect direction, 0 = uninformative).
+"""
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np
+import torch
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--data-fraction", type=float, default=1.0)
+    ap.add_argument("--frames", type=int, default=256)
+    ap.add_argument("--samples", type=int, default=8)
+    a = ap.parse_args()
+    import sim
+    from eval import load_policy
+
+    torch.manual_seed(0)
+    pol = load_policy(a.run)
+    ds = sim.data.DemoDataset(a.data, horizon=pol.config.horizon, control=pol.config.control,
+                              data_fraction=a.data_fraction)
+    n = min(a.frames, len(ds))
+    idx = np.random.default_rng(0).choice(len(ds), n, replace=False)
+    obs = {"top": torch.from_numpy(ds.top[idx]), "wrist": torch.from_numpy(ds.wrist[idx]),
+           "state": torch.from_numpy(ds.state[idx]), "instruction": [ds.instructions[ds.frame_episode[i]] for i in idx]}
+    gt = torch.from_numpy(np.stack([ds.actions[ds.chunk_frames(int(i))[0]] for i in idx]))
+    with torch.no_grad():
+        pred = torch.stack([pol.predict_action_chunk(obs) for _ in range(a.samples)]).mean(0)
+    moving = gt[:, 0, :2].norm(dim=1) > 0.01
+    cos = torch.nn.functional.cosine_similarity(pred[moving, 0, :2], gt[moving, 0, :2], dim=1)
+    print(json.dumps({
+        "run": a.run, "frames": n, "moving_frames": int(moving.sum()),
+        "xy_cosine_first_action": float(cos.mean()) if moving.any() else None,
+        "mae_per_dim": (pred - gt).abs().mean((0, 1)).tolist(),
+        "mae_constant_predictor": (gt - gt.mean((0, 1))).abs().mean((0, 1)).tolist(),
+    }))
+
+
+if __name__ == "__main__":
+    main()
