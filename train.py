@@ -53,7 +53,7 @@ class Config:
     warmup: int = 100
     seed: int = 0
     out: str = "runs/default"
-    resume: bool = False
+    resume: bool = False              # require a checkpoint in OUT (rerunning resumes anyway when one exists)
     device: str = "cpu"
     bf16: bool = False                # bf16 autocast (measured slower than fp32 for these small models on CPU)
     ckpt_every: int = 250
@@ -211,7 +211,7 @@ def feature_cache(cfg: Config, policy, dataset, dirs) -> dict[str, torch.Tensor]
         for s in sim.data.read_index(d)["shards"]:
             h.update(s["sha256"].encode())
     kind = "fa" if cfg.variant == "equivla" else "plain"
-    h.update(f"{kind}:{cfg.group_order if kind == 'fa' else 0}:{cfg.data_fraction}".encode())
+    h.update(f"{kind}:{cfg.group_order if kind == 'fa' else 0}:{cfg.data_fraction}:{policy.config.mask_top}".encode())
     path = Path(cfg.cache_dir) / f"features-{h.hexdigest()[:20]}.safetensors"
     if is_main() and not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -237,8 +237,8 @@ def feature_cache(cfg: Config, policy, dataset, dirs) -> dict[str, torch.Tensor]
 
 def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
     """Gather a training batch of samples ``idx`` (frames) from the cache."""
-    chunk = np.stack([dataset.chunk_frames(int(i))[0] for i in idx])
-    pad = np.stack([dataset.chunk_frames(int(i))[1] for i in idx])
+    frames, pads = zip(*(dataset.chunk_frames(int(i)) for i in idx))
+    chunk, pad = np.stack(frames), np.stack(pads)
     t = torch.from_numpy
     return {
         "features": {k: v[t(idx)].to(device) for k, v in feats.items()},
@@ -312,6 +312,7 @@ def load_checkpoint(cfg: Config, model, opt) -> int:
 
 def main(argv=None):
     cfg = parse_args(argv)
+    t_start = time.time()
     ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
     if ddp:
         dist.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
@@ -353,6 +354,8 @@ def main(argv=None):
 
     # --- resume
     start = load_checkpoint(cfg, policy, opt)
+    if cfg.resume and start == 0:
+        raise SystemExit(f"--resume given but {checkpoint_dir(cfg)} holds no checkpoint")
     if start:
         log(f"resumed from {checkpoint_dir(cfg)} at step {start}")
     model = torch.nn.parallel.DistributedDataParallel(policy) if ddp else policy
@@ -416,6 +419,7 @@ def main(argv=None):
             log(f"success {t}: {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} "
                 f"(95% CI {r['ci95'][0]:.2f}-{r['ci95'][1]:.2f})")
         log(f"overall success rate: {res['success_rate']:.3f}")
+    log(f"total wall time {time.time() - t_start:.0f}s")
     if ddp:
         dist.destroy_process_group()
 

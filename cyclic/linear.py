@@ -133,9 +133,9 @@ class EquivariantLinear(nn.Module):
             k = torch.arange(u).view(1, 1, 1, u)
             flat = (o * ci + i) * u + (j - k) % u
             self.register_buffer("_index", flat.reshape(co * u, ci * u), persistent=False)
-            self._pairs = []
+            self._pairs = {}
         else:
-            self._pairs = []  # (name, out slice, in slice, m_out, d_out, m_in, d_in)
+            self._pairs = {}  # "j_i" -> (d_out, d_in) of the block pair with a non-zero Hom space
             for jj, ((mo, bo), so) in enumerate(zip(out_rep.terms, out_rep.slices())):
                 for ii, ((mi, bi), si) in enumerate(zip(in_rep.terms, in_rep.slices())):
                     basis = hom_basis(bi, bo, self.u, torch.float32)
@@ -149,7 +149,7 @@ class EquivariantLinear(nn.Module):
                     name = f"weight_{jj}_{ii}"
                     self.register_parameter(name, nn.Parameter(torch.empty(mo, mi, nb).uniform_(-bound, bound)))
                     self.register_buffer(f"_basis_{jj}_{ii}", basis, persistent=False)
-                    self._pairs.append((f"{jj}_{ii}", so, si, mo, do, mi, di))
+                    self._pairs[f"{jj}_{ii}"] = (do, di)
         inv = out_rep.invariant_basis()  # (k, dim_out), orthonormal rows
         if inv.shape[0] > 0:  # rescale so each bias parameter is the value it adds (max entry 1)
             inv = inv / inv.abs().amax(dim=1, keepdim=True)
@@ -171,16 +171,15 @@ class EquivariantLinear(nn.Module):
         """The full ``(out_dim, in_dim)`` matrix W (differentiable in the parameters)."""
         if self.circulant:
             return torch.take(self.weight, self._index)
-        blocks = {key: (mo, do, mi, di) for key, so, si, mo, do, mi, di in self._pairs}
         rows = []
         for jj, ((mo, bo), so) in enumerate(zip(self.out_rep.terms, self.out_rep.slices())):
             row = []
             for ii, ((mi, bi), si) in enumerate(zip(self.in_rep.terms, self.in_rep.slices())):
                 key = f"{jj}_{ii}"
-                if key in blocks:
+                if key in self._pairs:
                     p = getattr(self, f"weight_{key}")
                     B = getattr(self, f"_basis_{key}").to(p.dtype)
-                    _, do, _, di = blocks[key]
+                    do, di = self._pairs[key]
                     row.append(torch.einsum("oib,bxy->oxiy", p, B).reshape(mo * do, mi * di))
                 else:
                     row.append(self._new_zeros(so.stop - so.start, si.stop - si.start))

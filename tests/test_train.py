@@ -54,6 +54,8 @@ def test_rerun_resumes_and_refuses_incompatible(shared, capsys):
         train.main(tiny_args(shared, out, steps=6)[:-3] + ["--group-order", "8", "--no-bf16"])
     with pytest.raises(SystemExit, match="variant"):
         train.main(tiny_args(shared, out, "baseline", steps=6))
+    with pytest.raises(SystemExit, match="holds no checkpoint"):
+        train.main(tiny_args(shared, shared["root"] / "run-empty", steps=2) + ["--resume"])
 
 
 def test_kill_and_resume(shared):
