@@ -47,7 +47,8 @@ def load_policy(run: str | Path, device="cpu"):
     policy = build_policy(cfg["variant"], group_order=cfg["group_order"], control=cfg["control"], backbone=backbone,
                           horizon=cfg["horizon"], fields=cfg["fields"], depth=cfg["depth"], heads=cfg["heads"],
                           flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
-                          context_pos=meta.get("policy_config", {}).get("context_pos", False))
+                          context_pos=meta.get("policy_config", {}).get("context_pos", False),
+                          keypoints=meta.get("policy_config", {}).get("keypoints", 0))
     policy.load_state_dict(load_file(str(weights)))
     policy.to(device).eval()
     policy.run_config = cfg
@@ -178,14 +179,28 @@ def cmd_success(a):
                   f"CI [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}]  mean length {x['mean_length']:.1f}")
 
 
+def training_scene_kwargs(pol) -> dict:
+    """Env kwargs that draw scenes from the run's training distribution: the narrow sector/yaw
+    range for ``--narrow`` runs (train.NARROW_SECTOR / NARROW_YAW), the full table otherwise."""
+    if not pol.run_config.get("narrow"):
+        return {}
+    from sim.collect import narrow_kwargs
+    from train import NARROW_SECTOR, NARROW_YAW
+    return narrow_kwargs(NARROW_SECTOR, NARROW_YAW)
+
+
 def cmd_rotation(a):
-    """Success per whole-scene rotation angle (rotation generalisation)."""
+    """Success per whole-scene rotation angle (rotation generalisation): evaluation scenes are
+    drawn from the run's *training* distribution (narrow for ``--narrow`` runs) with evaluation
+    seeds, then the whole scene is rotated by each angle."""
     out = {}
     for run in a.run:
         pol = load_policy(run, a.device)
         tasks = run_tasks(pol, a.tasks)
+        kw = training_scene_kwargs(pol)
         out[run] = {f"{ang:g}": evaluate_success(pol, tasks, a.episodes, a.workers, a.device, math.radians(ang),
-                                                  n_action_steps=a.n_action_steps)["success_rate"] for ang in a.angles}
+                                                  env_kwargs=kw, n_action_steps=a.n_action_steps)["success_rate"]
+                    for ang in a.angles}
     _print_angle_table("rotation", out, a)
 
 

@@ -1,6 +1,6 @@
 """Train an EquiVLA-family policy on the tabletop demonstrations.  One readable file.
 
-    python train.py                                   # embedded default: EquiVLA, C_8, all tasks
+    python train.py                                   # embedded default: EquiVLA, C_8, task "place"
     python train.py --variant baseline --steps 2000 --out runs/baseline
     torchrun --nproc_per_node=2 train.py --steps 500  # DDP (gloo on CPU, nccl on CUDA)
 
@@ -38,7 +38,7 @@ from safetensors.torch import load_file, save_file
 class Config:
     variant: str = "equivla"          # baseline | equiactor | equivla
     group_order: int = 8              # u of C_u
-    tasks: str = "all"                # comma-separated task names, or "all"
+    tasks: str = "place"              # comma-separated task names, or "all" (place, pick_place, stack, align)
     control: str = "relative"         # relative | absolute
     data_fraction: float = 1.0        # fraction of demos per task (sample-efficiency runs)
     episodes: int = 100               # demonstrations collected per task when missing
@@ -46,9 +46,9 @@ class Config:
     backbone: str = "checkpoints/backbone.safetensors"  # frozen backbone (pretrained if missing)
     pretrain_steps: int = 1000
     cache_dir: str = "cache"          # frozen-backbone features, keyed by weights + data
-    steps: int = 3000
+    steps: int = 2000
     batch_size: int = 64
-    lr: float = 3e-4
+    lr: float = 6e-4
     weight_decay: float = 1e-4
     warmup: int = 100
     seed: int = 0
@@ -65,6 +65,7 @@ class Config:
     fields: int = 16
     depth: int = 4
     heads: int = 4
+    keypoints: int = 8                # spatial-softmax keypoint channels (0 = none; see models.perceptor)
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
                                       # x > 0 (sector -90..90 deg) with yaws in -20..20 deg
@@ -344,7 +345,7 @@ def main(argv=None):
     backbone = ensure_backbone(cfg, dataset)
     policy = build_policy(cfg.variant, group_order=cfg.group_order, control=cfg.control, backbone=backbone,
                           horizon=cfg.horizon, fields=cfg.fields, depth=cfg.depth, heads=cfg.heads,
-                          flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps)
+                          flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps, keypoints=cfg.keypoints)
     policy.fit_normalizer(dataset.state, dataset.actions)
     feats = feature_cache(cfg, policy, dataset, dirs)
     policy.to(device)

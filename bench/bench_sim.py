@@ -53,7 +53,7 @@ def symmetry(n_seeds: int = 10, size: int = 64) -> dict:
     yy, xx = np.mgrid[0:size, 0:size]
     cen = (size - 1) / 2
     disk = (xx - cen) ** 2 + (yy - cen) ** 2 <= (size / 2 - 1) ** 2
-    for task in ("pick_place", "stack", "align"):
+    for task in sim.TASK_SPECS:
         env = sim.TabletopEnv(task, image_size=size)
         d90, w90, d45, w45, d45_rand = [], [], [], [], []
         for s in range(n_seeds):
@@ -103,7 +103,7 @@ def vector_speed(steps: int, n: int) -> float:
 
 def experts(n_seeds: int) -> dict:
     out = {}
-    for task in ("pick_place", "stack", "align"):
+    for task in sim.TASK_SPECS:
         env = sim.TabletopEnv(task)
         t = time.perf_counter()
         eps = [sim.run_episode(env, sim.EVAL_SEED_BASE + i, record=False) for i in range(n_seeds)]

@@ -7,6 +7,11 @@ compares them with the demonstrated chunks: mean absolute error per action dimen
 the error of the best constant (the mean action), and, on frames where the expert moves
 (|dxy| > 1 cm), the cosine similarity between predicted and demonstrated xy motion of the
 first action (1 = perfect direction, 0 = uninformative).
+
+``--at-step T`` uses, instead of random frames, the frame at step T of every episode and
+compares the summed xy motion of the first 8 actions: at T = 0 the gripper sits at its fixed
+start pose, so the direction to the object can only come from the image (later, the state
+already points towards the object -- the "copycat" shortcut).
 """
 import argparse
 import json
@@ -25,6 +30,7 @@ def main():
     ap.add_argument("--data-fraction", type=float, default=1.0)
     ap.add_argument("--frames", type=int, default=256)
     ap.add_argument("--samples", type=int, default=8)
+    ap.add_argument("--at-step", type=int, default=None)
     a = ap.parse_args()
     import sim
     from eval import load_policy
@@ -35,16 +41,28 @@ def main():
                               data_fraction=a.data_fraction)
     n = min(a.frames, len(ds))
     idx = np.random.default_rng(0).choice(len(ds), n, replace=False)
+    if a.at_step is not None:
+        fe = np.asarray(ds.frame_episode)
+        idx = np.array([np.nonzero(fe == e)[0][a.at_step] for e in np.unique(fe)
+                        if (fe == e).sum() > a.at_step])
+        n = len(idx)
     obs = {"top": torch.from_numpy(ds.top[idx]), "wrist": torch.from_numpy(ds.wrist[idx]),
            "state": torch.from_numpy(ds.state[idx]), "instruction": [ds.instructions[ds.frame_episode[i]] for i in idx]}
     gt = torch.from_numpy(np.stack([ds.actions[ds.chunk_frames(int(i))[0]] for i in idx]))
     with torch.no_grad():
         pred = torch.stack([pol.predict_action_chunk(obs) for _ in range(a.samples)]).mean(0)
-    moving = gt[:, 0, :2].norm(dim=1) > 0.01
-    cos = torch.nn.functional.cosine_similarity(pred[moving, 0, :2], gt[moving, 0, :2], dim=1)
+    if a.at_step is not None:
+        g8, p8 = gt[:, :8, :2].sum(1), pred[:, :8, :2].sum(1)
+        moving = g8.norm(dim=1) > 0.01
+        cos = torch.nn.functional.cosine_similarity(p8[moving], g8[moving], dim=1)
+    else:
+        moving = gt[:, 0, :2].norm(dim=1) > 0.01
+        cos = torch.nn.functional.cosine_similarity(pred[moving, 0, :2], gt[moving, 0, :2], dim=1)
     print(json.dumps({
         "run": a.run, "frames": n, "moving_frames": int(moving.sum()),
-        "xy_cosine_first_action": float(cos.mean()) if moving.any() else None,
+        "at_step": a.at_step,
+        ("xy_cosine_first_8_actions" if a.at_step is not None else "xy_cosine_first_action"):
+            float(cos.mean()) if moving.any() else None,
         "mae_per_dim": (pred - gt).abs().mean((0, 1)).tolist(),
         "mae_constant_predictor": (gt - gt.mean((0, 1))).abs().mean((0, 1)).tolist(),
     }))

@@ -99,7 +99,7 @@ class EquiActor(nn.Module):
 
     def __init__(self, u: int = 8, fields: int = 16, depth: int = 4, heads: int = 4, horizon: int = 16,
                  state_rep: str = STATE_REP, action_rep: str = ACTION_REPS["relative"], context: str = "invariant",
-                 ctx_dim: int = 64, ctx_fields: int | None = None, cond_dim: int = 128):
+                 ctx_dim: int = 64, ctx_fields: int | None = None, cond_dim: int = 128, extra_rep: str | None = None):
         super().__init__()
         if context not in ("invariant", "equivariant"):
             raise ValueError(f"context must be 'invariant' or 'equivariant', got {context!r}")
@@ -111,6 +111,9 @@ class EquiActor(nn.Module):
         self.time = TimeEmbedding(cond_dim)
         self.state_enc = nn.Sequential(EquivariantLinear(self.state_rep, reg), nn.GELU(), RegularLinear(fields, fields, u))
         self.action_in = EquivariantLinear(self.action_rep, reg)
+        # optional extra observation features (e.g. spatial keypoints) added to the state token
+        self.extra_rep = Rep(str(extra_rep), u) if extra_rep else None
+        self.extra_in = EquivariantLinear(self.extra_rep, reg) if extra_rep else None
         self.time_in = EquivariantLinear(Rep.trivial(u, cond_dim), reg)
         self.action_mid = RegularLinear(fields, fields, u)
         self.pos = nn.Parameter(torch.randn(1, horizon + 1, fields) * 0.02)  # trivial rep
@@ -149,7 +152,7 @@ class EquiActor(nn.Module):
                 mask = torch.cat([m1.bool(), m2.bool()], 1)
         return ctx, mask
 
-    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state):
+    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state, extra=None):
         B, H, A = noisy.shape
         if H != self.horizon or A != self.action_rep.dim:
             raise ValueError(f"EquiActor expects noisy actions (B, {self.horizon}, {self.action_rep.dim}), got {tuple(noisy.shape)}")
@@ -157,15 +160,22 @@ class EquiActor(nn.Module):
             raise ValueError(f"EquiActor expects state (B, {self.state_rep.dim}), got {tuple(state.shape)}")
         c = self.time(k)
         s = self.state_enc(state)[:, None]  # (B, 1, W)
+        if self.extra_in is not None:
+            if extra is None or extra.shape[-1] != self.extra_rep.dim:
+                raise ValueError(f"this EquiActor needs extra features of rep {self.extra_rep} "
+                                 f"(B, {self.extra_rep.dim}), got {None if extra is None else tuple(extra.shape)}")
+            s = s + self.extra_in(extra)[:, None]
         a = self.action_mid(F.gelu(self.action_in(noisy) + self.time_in(c)[:, None]))
         x = torch.cat([s, a], 1) + self.pos_proj(self.pos)
         for layer in self.layers:
             x = layer(x, c, ctx, ctx_mask)
         return self.decoder(self.final_norm(x, c)[:, 1:])
 
-    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None):
-        """Velocity field v_theta(a^k, k, z, s) (Eq. flow_loss / velocity_equivariance): (B, H, A)."""
+    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None, extra=None):
+        """Velocity field v_theta(a^k, k, z, s) (Eq. flow_loss / velocity_equivariance): (B, H, A).
+        ``extra`` ``(B, extra_rep.dim)``: observation features of rep ``extra_rep`` (if built with one),
+        encoded equivariantly into the state token."""
         ctx, mask = self.prepare_context(context, context_mask, inv_context, inv_mask)
-        return self.velocity_prepared(noisy, k, ctx, mask, state)
+        return self.velocity_prepared(noisy, k, ctx, mask, state, extra)
 
     forward = velocity

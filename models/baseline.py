@@ -64,7 +64,7 @@ class BaselineDiT(nn.Module):
     """Plain DiT flow-matching head of width ``width`` (GR00T N1.5 style)."""
 
     def __init__(self, width: int = 128, depth: int = 4, heads: int = 4, horizon: int = 16, state_dim: int = 6,
-                 action_dim: int = 5, ctx_dim: int = 64, cond_dim: int = 128):
+                 action_dim: int = 5, ctx_dim: int = 64, cond_dim: int = 128, extra_dim: int = 0):
         super().__init__()
         self.width, self.depth, self.heads, self.horizon = width, depth, heads, horizon
         self.state_dim, self.action_dim, self.ctx_dim = state_dim, action_dim, ctx_dim
@@ -73,6 +73,8 @@ class BaselineDiT(nn.Module):
         self.action_in, self.time_in, self.action_mid = (nn.Linear(action_dim, width), nn.Linear(cond_dim, width),
                                                          nn.Linear(width, width))
         self.pos = nn.Parameter(torch.randn(1, horizon + 1, width) * 0.02)
+        self.extra_dim = extra_dim  # optional extra observation features (keypoints) added to the state token
+        self.extra_in = nn.Linear(extra_dim, width) if extra_dim else None
         self.ctx_norm = nn.LayerNorm(ctx_dim)
         self.layers = nn.ModuleList([DiTLayer(width, heads, cond_dim, ctx_dim) for _ in range(depth)])
         self.final_norm = AdaLN(width, cond_dim)
@@ -83,7 +85,7 @@ class BaselineDiT(nn.Module):
             raise ValueError(f"BaselineDiT expects context of width {self.ctx_dim}, got {tuple(context.shape)}")
         return self.ctx_norm(context), context_mask
 
-    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state):
+    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state, extra=None):
         B, H, A = noisy.shape
         if H != self.horizon or A != self.action_dim:
             raise ValueError(f"BaselineDiT expects noisy actions (B, {self.horizon}, {self.action_dim}), got {tuple(noisy.shape)}")
@@ -91,13 +93,19 @@ class BaselineDiT(nn.Module):
             raise ValueError(f"BaselineDiT expects state (B, {self.state_dim}), got {tuple(state.shape)}")
         c = self.time(k)
         a = self.action_mid(F.gelu(self.action_in(noisy) + self.time_in(c)[:, None]))
-        x = torch.cat([self.state_enc(state)[:, None], a], 1) + self.pos
+        s = self.state_enc(state)
+        if self.extra_in is not None:
+            if extra is None or extra.shape[-1] != self.extra_dim:
+                raise ValueError(f"this BaselineDiT needs extra features (B, {self.extra_dim}), "
+                                 f"got {None if extra is None else tuple(extra.shape)}")
+            s = s + self.extra_in(extra)
+        x = torch.cat([s[:, None], a], 1) + self.pos
         for layer in self.layers:
             x = layer(x, c, ctx, ctx_mask)
         return self.decoder(self.final_norm(x, c)[:, 1:])
 
-    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None):
+    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None, extra=None):
         ctx, mask = self.prepare_context(context, context_mask)
-        return self.velocity_prepared(noisy, k, ctx, mask, state)
+        return self.velocity_prepared(noisy, k, ctx, mask, state, extra)
 
     forward = velocity

@@ -12,10 +12,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cyclic import EquivariantLinear, GroupPool, Rep, RegularLinear, align_all_tokens, rotate_all
+from cyclic import (EquivariantLinear, GroupPool, Rep, RegularLayerNorm, RegularLinear, align_all_tokens,
+                    patch_centers, rotate_all)
 
 __all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens",
-           "patch_position_features", "POSITION_REP"]
+           "patch_position_features", "POSITION_REP", "SpatialKeypoints", "RegularSpatialKeypoints"]
 
 #: representation of :func:`patch_position_features` (per token, in vector order)
 POSITION_REP = "1xR1 + 1xR2 + 1xR3 + 4x0"
@@ -214,3 +215,63 @@ class EquiPerceptor(nn.Module):
         valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), lang_mask.bool()], 1)
         eq, inv = self.adapter(self.psi_eq(z_eq), z_ctx, lang, valid)
         return eq, inv, valid
+
+
+class SpatialKeypoints(nn.Module):
+    """Spatial-softmax keypoints (Levine et al. 2016; robomimic / Diffusion Policy's visual readout).
+
+    ``(B, N, D)`` patch tokens of an n x n grid -> ``(B, 2K)``: for every keypoint channel c,
+    ``w_c = softmax_i(l_c(LN(z_i)))`` over the N tokens and ``p_c = sum_i w_ci pos_i`` with
+    ``pos_i = patch_centers(n)_i / (n/2)`` (x right, y up, image half-width = 1).  Layout
+    ``[x_1, y_1, x_2, y_2, ...]``: K blocks of the rho_1 representation ``"K x R1"`` -- a
+    rotation of the token grid rotates every keypoint (exactly when the logits rotate with
+    the grid).  Attention over context tokens must *learn* to locate an object; this readout
+    hands the actor positions directly, a linear function away from "object minus gripper".
+    """
+
+    def __init__(self, dim: int, keypoints: int, n: int):
+        super().__init__()
+        self.keypoints, self.n = keypoints, n
+        self.norm = nn.LayerNorm(dim)
+        self.logits = nn.Linear(dim, keypoints)
+        self.register_buffer("pos", (patch_centers(n) / (n / 2.0)).float(), persistent=False)
+
+    def forward(self, z):
+        if z.ndim != 3 or z.shape[1] != self.n * self.n:
+            raise ValueError(f"SpatialKeypoints expects tokens (B, {self.n * self.n}, D), got {tuple(z.shape)}")
+        w = self.logits(self.norm(z)).softmax(dim=1)  # (B, N, K)
+        return torch.einsum("bnk,nc->bkc", w, self.pos).flatten(1)  # (B, 2K)
+
+
+class RegularSpatialKeypoints(nn.Module):
+    """Equivariant spatial-softmax keypoints of regular tokens: ``(B, N, C*u)`` -> ``(B, 2K*u)``.
+
+    Logits ``l = RegularLinear(C -> K)(RegularLayerNorm(z))`` are K regular fields per token;
+    for every field c and group slot k a softmax over the tokens gives a keypoint
+    ``p_ck = sum_i softmax_i(l_ick) pos_i`` (pos as in :class:`SpatialKeypoints`).  Under
+    ``A(g) = tau(g) (x) rho_reg(g)`` (slot shift ``k -> k + g``, tokens permuted by tau(g)):
+    ``p'_ck = R(g theta) p_{c,k-g}`` with theta = 2 pi / u (tau(g) moves token centres by
+    R(g theta), exactly for u | 4 and up to the grid defect otherwise).  Rotating every slot
+    back, ``q_ck = R(-k theta) p_ck``, gives ``q'_ck = R(-(k) theta) R(g theta) p_{c,k-g} =
+    q_{c,k-g}``: each coordinate of q is a regular field.  Output layout ``(K, 2, u)``
+    flattened (keypoint, coordinate, group slot): 2K regular fields.
+    """
+
+    def __init__(self, fields: int, keypoints: int, u: int, n: int):
+        super().__init__()
+        self.fields, self.keypoints, self.u, self.n = fields, keypoints, u, n
+        self.norm = RegularLayerNorm(fields, u)
+        self.logits = RegularLinear(fields, keypoints, u)
+        self.register_buffer("pos", (patch_centers(n) / (n / 2.0)).float(), persistent=False)
+        th = -2 * torch.pi * torch.arange(u, dtype=torch.float64) / u
+        rot = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
+        self.register_buffer("rot", rot.float(), persistent=False)  # (u, 2, 2): R(-k theta)
+
+    def forward(self, z):
+        if z.ndim != 3 or z.shape[1] != self.n * self.n or z.shape[-1] != self.fields * self.u:
+            raise ValueError(f"RegularSpatialKeypoints expects regular tokens (B, {self.n * self.n}, "
+                             f"{self.fields}x{self.u}), got {tuple(z.shape)}")
+        l = self.logits(self.norm(z)).unflatten(-1, (self.keypoints, self.u))  # (B, N, K, u)
+        p = torch.einsum("bnku,nc->bkuc", l.softmax(dim=1), self.pos)  # (B, K, u, 2)
+        q = torch.einsum("udc,bkuc->bkdu", self.rot, p)  # (B, K, 2, u)
+        return q.flatten(1)

@@ -46,7 +46,8 @@ from .actor import ACTION_REPS, STATE_REP, EquiActor
 from .backbone import Backbone
 from .baseline import BaselineDiT
 from .normalize import Normalizer
-from .perceptor import POSITION_REP, EquiPerceptor, ResidualMLP, frame_average, patch_position_features
+from .perceptor import (POSITION_REP, EquiPerceptor, RegularSpatialKeypoints, ResidualMLP, SpatialKeypoints,
+                        frame_average, patch_position_features)
 
 __all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_policy", "load_policy"]
 
@@ -76,6 +77,7 @@ class PolicyConfig:
     beta_s: float = 0.999
     backbone: dict = field(default_factory=dict)
     context_pos: bool = True  # add a (equivariant, for EquiVLA) position embedding to the visual context tokens
+    keypoints: int = 8        # spatial-softmax keypoint channels fed to the state token (0 = none)
 
 
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
@@ -132,18 +134,27 @@ class Policy(nn.Module):
         self.action_norm = Normalizer(self.action_rep, self.u)
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
+        K, n = int(c.keypoints), backbone.grid
+        if K < 0:
+            raise ValueError(f"keypoints must be >= 0, got {K}")
+        # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
+        # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
+        # as their tokens are)
         if c.variant == "equivla":
             self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None)
+            self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n) if K else None
             self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
-                                   context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim, **common)
+                                   context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim,
+                                   extra_rep=f"{2 * K}xreg" if K else None, **common)
         else:
             self.psi = ResidualMLP(D, Dc)
+            self.keypoint_head = SpatialKeypoints(Dc, K, n) if K else None
             if c.variant == "equiactor":
                 self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
-                                       context="invariant", ctx_dim=Dc, **common)
+                                       context="invariant", ctx_dim=Dc, extra_rep=f"{K}xR1" if K else None, **common)
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
-                                         ctx_dim=Dc, **common)
+                                         ctx_dim=Dc, extra_dim=2 * K, **common)
         if c.context_pos:
             # position of each top-image context token (patch_position_features): equivariant
             # (rep POSITION_REP -> regular fields) for EquiVLA, a plain linear map otherwise.
@@ -204,8 +215,9 @@ class Policy(nn.Module):
             raise ValueError(f"wrist tokens must be (B, {nw}, {D}), got {tuple(f['wrist'].shape)}")
 
     def context(self, features: dict, instruction, B: int):
-        """Context for the action head: ``(ctx, ctx_mask, inv_ctx, inv_mask)`` (gradients flow
-        through the frozen fusion into psi / psi_inv)."""
+        """Context for the action head: ``(ctx, ctx_mask, inv_ctx, inv_mask, extra)`` (gradients
+        flow through the frozen fusion into psi / psi_inv); ``extra`` = spatial keypoints of the
+        visual tokens (or None)."""
         if isinstance(instruction, str):
             instruction = [instruction] * B
         if len(instruction) != B:
@@ -216,16 +228,18 @@ class Policy(nn.Module):
         ids, mask = ids.to(dev), mask.to(dev)
         if self.variant == "equivla":
             eq, inv, valid = self.perceptor(self.backbone, features["z_eq"], features["z_inv"], features["wrist"], ids, mask)
+            extra = self.keypoint_head(eq) if self.keypoint_head is not None else None
             if self.config.context_pos:
                 eq = eq + self.ctx_pos(self._pos_feats)[None]
-            return eq, None, inv, valid
+            return eq, None, inv, valid, extra
         z = self.backbone.fuse(self.psi(features["tokens"]), features["wrist"], ids, mask)
+        N = features["tokens"].shape[1]
+        extra = self.keypoint_head(z[:, :N]) if self.keypoint_head is not None else None
         if self.config.context_pos:
-            N = features["tokens"].shape[1]
             z = torch.cat([z[:, :N] + self.ctx_pos(self._pos_feats)[None], z[:, N:]], dim=1)
         nv = features["tokens"].shape[1] + features["wrist"].shape[1]
         valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), mask], 1)
-        return z, valid, None, None
+        return z, valid, None, None, extra
 
     def _features_from(self, batch: dict, B: int) -> dict:
         if "features" in batch and batch["features"] is not None:
@@ -266,12 +280,12 @@ class Policy(nn.Module):
         B = a.shape[0]
         s = self.state_norm.normalize(self._state(batch["state"], B))
         feats = self._features_from(batch, B)
-        ctx, cmask, inv, imask = self.context(feats, batch["instruction"], B)
+        ctx, cmask, inv, imask, extra = self.context(feats, batch["instruction"], B)
         an = self.action_norm.normalize(a)
         eps = torch.randn_like(an)
         k = self.sample_flow_time(B, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
-        v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask)
+        v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra)
         err = (v - (an - eps)) ** 2
         if batch.get("action_pad") is not None:
             w = (~_tensor(batch["action_pad"], "action_pad", torch.bool).to(err.device))[..., None].float()
@@ -289,7 +303,7 @@ class Policy(nn.Module):
         s = self._state(obs["state"])
         B = s.shape[0]
         feats = features if features is not None else self._features_from(obs, B)
-        ctx, cmask, inv, imask = self.context(feats, obs["instruction"], B)
+        ctx, cmask, inv, imask, extra = self.context(feats, obs["instruction"], B)
         ctx, cmask = self.actor.prepare_context(ctx, cmask, inv, imask)
         sn = self.state_norm.normalize(s)
         H, A = self.config.horizon, self.action_dim
@@ -302,7 +316,7 @@ class Policy(nn.Module):
         K = self.config.flow_steps
         for i in range(K):
             k = torch.full((B,), i / K, device=s.device)
-            x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn) / K
+            x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn, extra) / K
         return self.action_norm.unnormalize(x)
 
     def reset(self):

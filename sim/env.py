@@ -114,6 +114,9 @@ class TaskSpec:
 
 
 TASK_SPECS = {
+    "place": TaskSpec("place", "EquiVLA/Place-v0",
+                      ("block", "pad"), 0, 1,
+                      "put the {m} block on the {d} pad"),
     "pick_place": TaskSpec("pick_place", "EquiVLA/PickPlace-v0",
                            ("block", "pad", "block", "block", "pad"), 0, 1,
                            "put the {m} block on the {d} pad"),
@@ -470,7 +473,7 @@ class TabletopEnv(gym.Env):
         m, t = self.spec_task.mover, self.spec_task.dest
         dxy = float(np.linalg.norm(pos[m, :2] - pos[t, :2]))
         released = self._grip < 0.0
-        if self.task == "pick_place":
+        if self.task in ("place", "pick_place"):
             on = pos[m, 2] < 2 * S.PAD_HALF[1] + S.BLOCK_HALF + 0.01
             return bool(dxy < 0.03 and on and released)
         if self.task == "stack":

@@ -100,7 +100,7 @@ class Expert:
         dest_xy = dp[:2] + rot2(dyaw) @ self.place_eps
         self.place_xy = dest_xy - off_xy
         self.place_yaw = cur[3] + turn
-        if self.spec.name == "pick_place":
+        if self.spec.name in ("place", "pick_place"):
             rest_z = 2 * S.PAD_HALF[1] + S.BLOCK_HALF
         elif self.spec.name == "stack":
             rest_z = dp[2] + 2 * S.BLOCK_HALF

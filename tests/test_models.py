@@ -173,8 +173,9 @@ def test_equivla_c8_per_angle_and_c4_subgroup():
 
 def test_equiactor_variant_exact_with_fixed_context():
     """Base VLA + EquiActor: equivariant to float precision when the (invariant) context is held
-    fixed, i.e. only state and noise rotate (Cor. e2e with Delta = 0)."""
-    p = _policy("equiactor", 8)
+    fixed, i.e. only state and noise rotate (Cor. e2e with Delta = 0).  Built without spatial
+    keypoints: those are rho_1 vectors of the image, not invariant context."""
+    p = _policy("equiactor", 8, keypoints=0)
     obs = _obs()
     feats = p.encode_frames(obs["top"], obs["wrist"])
     noise = torch.randn(2, 4, 5)
@@ -219,3 +220,61 @@ def test_patch_position_features_equivariant():
             # rho(g) reproduces the table, i.e. f[tau(g) j] = rho(g) f[j]
             moved = rotate_tokens(f, n, 4, g)
             torch.testing.assert_close(rep.act(g, moved), f, atol=1e-12, rtol=0)
+
+
+# ----------------------------------------------------------------------------- spatial keypoints
+@pytest.mark.parametrize("u", [1, 2, 4])
+def test_regular_spatial_keypoints_exact_for_u_dividing_4(u):
+    """q(A(g) z) = rho_reg(g) q(z) for every g when tau~ is exact (u | 4), to float precision."""
+    from cyclic import Rep
+    from models.perceptor import RegularSpatialKeypoints, act_tokens
+    torch.manual_seed(0)
+    m = RegularSpatialKeypoints(3, 5, u, 6)
+    _perturb(m, 0.5)
+    z = torch.randn(2, 36, 3 * u)
+    y = m(z)
+    assert y.shape == (2, 2 * 5 * u)
+    out = Rep.regular(u, 10)
+    for g in range(u):
+        torch.testing.assert_close(m(act_tokens(z, g, u, 6)), out.act(g, y), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("u", [3, 8])
+def test_regular_spatial_keypoints_approximate_report(u):
+    """For u not dividing 4 the token map is approximate (grid defect); the error is reported and
+    it vanishes on the elements of the C_4 subgroup (u = 8, even g)."""
+    from cyclic import Rep
+    from models.perceptor import RegularSpatialKeypoints, act_tokens
+    torch.manual_seed(0)
+    m = RegularSpatialKeypoints(3, 4, u, 8)
+    z = torch.randn(4, 64, 3 * u)
+    with torch.no_grad():
+        y = m(z)
+    out = Rep.regular(u, 8)
+    with torch.no_grad():
+        errs = [float((m(act_tokens(z, g, u, 8)) - out.act(g, y)).abs().max()) for g in range(u)]
+    print(f"C_{u} keypoint equivariance error per element: {[round(e, 4) for e in errs]}")
+    assert errs[0] < 1e-6
+    if u == 8:
+        assert max(errs[0::2]) < 1e-5
+    assert max(errs) < 2.0  # keypoints live in the unit square scaled by sqrt(2)
+
+
+def test_spatial_keypoints_rotate_as_rho1_under_exact_token_rotation():
+    from cyclic import Rep, rotate_tokens
+    from models.perceptor import SpatialKeypoints
+    torch.manual_seed(0)
+    m = SpatialKeypoints(8, 3, 4)
+    z = torch.randn(2, 16, 8)
+    y = m(z)
+    r1 = Rep("3xR1", 4)
+    for g in range(4):
+        torch.testing.assert_close(m(rotate_tokens(z, 4, 4, g)), r1.act(g, y), atol=1e-5, rtol=1e-5)
+
+
+def test_spatial_keypoints_bad_input():
+    from models.perceptor import RegularSpatialKeypoints, SpatialKeypoints
+    with pytest.raises(ValueError, match="SpatialKeypoints"):
+        SpatialKeypoints(8, 3, 4)(torch.randn(2, 15, 8))
+    with pytest.raises(ValueError, match="RegularSpatialKeypoints"):
+        RegularSpatialKeypoints(2, 3, 4, 4)(torch.randn(2, 16, 7))

@@ -12,7 +12,7 @@ from sim import data as D
 from sim import scene as S
 from sim.env import rot2
 
-SHORT = ["pick_place", "stack", "align"]
+SHORT = list(sim.TASK_SPECS)  # place, pick_place, stack, align
 
 
 def _mad(a, b):

@@ -109,3 +109,16 @@ def test_eval_subcommands(shared, capsys):
     ev.main(["latency", "--orders", "4", "--rounds", "1", "--json"])
     rows = json.loads(capsys.readouterr().out)["results"]
     assert {r["variant"] for r in rows} == {"baseline", "equiactor", "equivla"}
+
+
+def test_rotation_eval_draws_scenes_from_the_training_distribution():
+    """A --narrow run is evaluated on narrow scenes (then rotated); a full-table run on the full table."""
+    import math
+    import types
+
+    import eval as ev
+    from train import NARROW_SECTOR, NARROW_YAW
+    kw = ev.training_scene_kwargs(types.SimpleNamespace(run_config={"narrow": True}))
+    assert kw["sector"] == [math.radians(x) for x in NARROW_SECTOR]
+    assert kw["yaw_range"] == [math.radians(x) for x in NARROW_YAW]
+    assert ev.training_scene_kwargs(types.SimpleNamespace(run_config={"narrow": False})) == {}

@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# Reproduce RESULTS.md on 2 CPU cores: two queues of (train -> evaluate) jobs run side by side,
+# one thread each.  Every step is resumable: a finished run is not retrained (train.py resumes
+# from its checkpoint and does 0 steps), an existing result file is not recomputed.
+#
+#   bash bench/reproduce.sh            # everything (several hours on 2 cores)
+#   QUEUE=a bash bench/reproduce.sh    # only queue a (or b)
+#
+# Task: "place" (one block, one pad), relative control, 100 demos, 2000 steps, lr 6e-4, C_8.
+set -u
+cd "$(dirname "$0")/.."
+R=docs/results
+mkdir -p "$R" runs
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0"
+
+train() {  # train OUT [flags...]
+  local out=$1; shift
+  [ -f "$out/model.safetensors" ] && return 0
+  python3 train.py $COMMON --out "$out" "$@" > "$out.log" 2>&1 || { echo "FAILED: train $out (see $out.log)"; return 1; }
+}
+result() {  # result FILE eval-args...
+  local f=$1; shift
+  [ -s "$f" ] && return 0
+  python3 eval.py "$@" --json > "$f.tmp" 2> "$f.err" && mv "$f.tmp" "$f" || echo "FAILED: eval $f (see $f.err)"
+}
+success() { train "$@" && result "$R/success-$(basename "$1").json" success --run "$1" --episodes 50 --workers 1; }
+narrow() {
+  train "$@" --narrow && {
+    result "$R/rotation-$(basename "$1").json" rotation --run "$1" --episodes 10 --workers 1
+    result "$R/orientation-$(basename "$1").json" orientation-shift --run "$1" --episodes 10 --workers 1; }
+}
+
+# The frozen backbone used for every run below (fingerprint d1006dba2ebfd940 here) was pretrained by
+# train.py's first run on the pick_place, stack and align demos (1000 steps, seed 0); recreate it
+# the same way when missing.
+if [ ! -f checkpoints/backbone.safetensors ]; then
+  for t in pick_place stack align; do
+    [ -f data/$t-relative/index.json ] || python3 -m sim.collect --task $t --episodes 100 --out data/$t-relative
+  done
+  python3 -m models.pretrain --data data/pick_place-relative data/stack-relative data/align-relative \
+    --steps 1000 --seed 0 --out checkpoints/backbone.safetensors
+fi
+
+# the demos are shared by both queues: create them before forking
+python3 -c "
+import sim
+from sim.collect import collect, narrow_kwargs
+from train import NARROW_SECTOR, NARROW_YAW
+import pathlib
+for d, kw in (('data/place-relative', {}), ('data/place-relative-narrow', narrow_kwargs(NARROW_SECTOR, NARROW_YAW))):
+    if not (pathlib.Path(d) / 'index.json').exists():
+        print(collect('place', 100, d, env_kwargs=kw, progress=False))
+"
+
+queue_a() {
+  success runs/place-baseline-s0 --variant baseline --seed 0
+  success runs/place-equiactor-s0 --variant equiactor --seed 0
+  success runs/place-baseline-s1 --variant baseline --seed 1
+  success runs/place-equiactor-s1 --variant equiactor --seed 1
+  narrow runs/narrow-baseline --variant baseline
+  narrow runs/narrow-equiactor --variant equiactor
+  success runs/place-baseline-f0.1 --variant baseline --data-fraction 0.1
+  success runs/place-baseline-f0.4 --variant baseline --data-fraction 0.4
+}
+queue_b() {
+  success runs/place-equivla-s0 --variant equivla --seed 0
+  success runs/place-equivla-s1 --variant equivla --seed 1
+  narrow runs/narrow-equivla --variant equivla
+  success runs/place-equivla-f0.1 --variant equivla --data-fraction 0.1
+  success runs/place-equivla-f0.4 --variant equivla --data-fraction 0.4
+  success runs/place-equivla-c4 --variant equivla --group-order 4
+  success runs/place-equivla-c16 --variant equivla --group-order 16
+}
+case "${QUEUE:-both}" in
+  a) queue_a ;;
+  b) queue_b ;;
+  *) queue_a & queue_b & wait ;;
+esac
+# cheap analyses over whatever finished
+result "$R/equivariance-place.json" equivariance --run runs/place-baseline-s0 --run runs/place-equiactor-s0 \
+  --run runs/place-equivla-s0 --observations 32 --plot "$R/equivariance_polar_place.png"
+echo "done: results in $R"
