@@ -22,7 +22,8 @@ train() {  # train OUT [flags...]
 result() {  # result FILE eval-args...
   local f=$1; shift
   [ -s "$f" ] && return 0
-  python3 eval.py "$@" --json > "$f.tmp" 2> "$f.err" && mv "$f.tmp" "$f" || echo "FAILED: eval $f (see $f.err)"
+  if python3 eval.py "$@" --json > "$f.tmp" 2> "$f.err"; then mv "$f.tmp" "$f"; rm -f "$f.err"
+  else echo "FAILED: eval $f (see $f.err)"; fi
 }
 success() { train "$@" && result "$R/success-$(basename "$1").json" success --run "$1" --episodes 50 --workers 1; }
 narrow() {

@@ -1,0 +1,117 @@
+"""Print RESULTS.md's tables (markdown) from the JSON files ``bench/reproduce.sh`` writes.
+
+    python3 bench/results_tables.py [--dir docs/results]
+
+Nothing here is typed in by hand: every cell comes from an ``eval.py ... --json`` output
+(success counts with Wilson 95% intervals, success per rotation angle, epsilon_eq), and the
+training wall time from the run's ``metrics.jsonl``.  Missing results print as "-".
+"""
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from eval import wilson  # noqa: E402
+
+VARIANTS = (("baseline", "GR00T-style baseline"), ("equiactor", "baseline + EquiActor"), ("equivla", "EquiVLA"))
+
+
+def load(d: Path, name):
+    f = d / name
+    return json.loads(f.read_text()) if f.exists() and f.stat().st_size else None
+
+
+def success_of(d, run):
+    """(successes, episodes) of run on its tasks, or None."""
+    j = load(d, f"success-{run}.json")
+    if not j:
+        return None
+    r = next(iter(j["results"].values()))
+    return r["successes"], r["episodes"]
+
+
+def train_time(run):
+    m = Path("runs") / run / "metrics.jsonl"
+    if not m.exists():
+        return "-"
+    rows = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
+    return f"{rows[-1]['time']:.0f} s" if rows else "-"
+
+
+def cell(ks):
+    if ks is None:
+        return "-"
+    k, n = ks
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def angle_table(d, kind, title):
+    rows = {v: load(d, f"{kind}-narrow-{v}.json") for v, _ in VARIANTS}
+    angles = next((list(next(iter(r["success_rate"].values())).keys()) for r in rows.values() if r), None)
+    print(f"\n### {title}\n")
+    if not angles:
+        print("(not produced yet)")
+        return
+    print("| method | " + " | ".join(f"{a} deg" for a in angles) + " | mean |")
+    print("|---|" + "---|" * (len(angles) + 1))
+    for v, name in VARIANTS:
+        r = rows[v]
+        if not r:
+            print(f"| {name} | " + " | ".join("-" for _ in angles) + " | - |")
+            continue
+        sr = next(iter(r["success_rate"].values()))
+        vals = [sr[a] for a in angles]
+        print(f"| {name} | " + " | ".join(f"{100 * x:.0f}%" for x in vals) + f" | {100 * sum(vals) / len(vals):.1f}% |")
+
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dir", default="docs/results")
+    d = Path(ap.parse_args().dir)
+
+    print("### 1. Success on `place` (50 evaluation episodes per seed; Wilson 95% CI)\n")
+    print("| method | seed 0 | seed 1 | pooled | training loop wall time (s0, s1) |\n|---|---|---|---|---|")
+    for v, name in VARIANTS:
+        s = [success_of(d, f"place-{v}-s{i}") for i in (0, 1)]
+        ok = [x for x in s if x]
+        pooled = (sum(x[0] for x in ok), sum(x[1] for x in ok)) if ok else None
+        print(f"| {name} | {cell(s[0])} | {cell(s[1])} | {cell(pooled)} | "
+              f"{train_time(f'place-{v}-s0')}, {train_time(f'place-{v}-s1')} |")
+
+    angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
+                "success per whole-scene rotation, 10 episodes per angle)")
+    print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
+    j = load(d, "equivariance-place.json")
+    if j:
+        print("| method | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) | x baseline |\n|---|---|---|---|")
+        res = j["results"]
+        base = next((r["mean"] for r in res.values() if r["variant"] == "baseline"), None)
+        for run, r in res.items():
+            ratio = f"{base / r['mean']:.1f}x smaller" if base and r["variant"] != "baseline" and r["mean"] > 0 else "1"
+            print(f"| {r['variant']} (`{Path(run).name}`) | {r['mean']:.3f} +- {r['std']:.3f} | "
+                  + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + f" | {ratio} |")
+    else:
+        print("(not produced yet)")
+
+    print("\n### 4. Sample efficiency (fraction of the 100 demonstrations; 50 episodes)\n")
+    print("| method | 10% | 40% | 100% (seed 0) |\n|---|---|---|---|")
+    for v, name in VARIANTS:
+        cells = [cell(success_of(d, f"place-{v}-f{f}")) for f in ("0.1", "0.4")] + [cell(success_of(d, f"place-{v}-s0"))]
+        if cells[0] == cells[1] == "-":
+            continue  # this variant has no sample-efficiency runs
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+    print("\n### 5. Group order (EquiVLA; 50 episodes; training loop wall time)\n")
+    print("| C_u | success | training loop |\n|---|---|---|")
+    for u, run in ((4, "place-equivla-c4"), (8, "place-equivla-s0"), (16, "place-equivla-c16")):
+        print(f"| C_{u} | {cell(success_of(d, run))} | {train_time(run)} |")
+
+    angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
+
+
+if __name__ == "__main__":
+    main()
