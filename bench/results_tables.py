@@ -33,11 +33,21 @@ def success_of(d, run):
 
 
 def train_time(run):
+    """Training-loop seconds from metrics.jsonl; a killed-and-resumed run restarts its clock,
+    so the segments are summed (marked with the number of segments)."""
     m = Path("runs") / run / "metrics.jsonl"
     if not m.exists():
         return "-"
     rows = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
-    return f"{rows[-1]['time']:.0f} s" if rows else "-"
+    if not rows:
+        return "-"
+    total, segments, last = 0.0, 1, 0.0
+    for r in rows:
+        if r["time"] < last:  # clock restarted: a resume
+            total, segments = total + last, segments + 1
+        last = r["time"]
+    total += last
+    return f"{total:.0f} s" + (f" ({segments} segments, resumed)" if segments > 1 else "")
 
 
 def cell(ks):
