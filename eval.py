@@ -41,14 +41,14 @@ def load_policy(run: str | Path, device="cpu"):
     if not cfg_path.exists() or not weights.exists():
         raise SystemExit(f"{run} is not a training run directory (missing config.json/model.safetensors)")
     meta = json.loads(cfg_path.read_text())
-    cfg = meta["config"]
+    cfg, pc = meta["config"], meta.get("policy_config", {})
     backbone = Backbone.load(cfg["backbone"])
     backbone.freeze()
     policy = build_policy(cfg["variant"], group_order=cfg["group_order"], control=cfg["control"], backbone=backbone,
                           horizon=cfg["horizon"], fields=cfg["fields"], depth=cfg["depth"], heads=cfg["heads"],
                           flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
-                          context_pos=meta.get("policy_config", {}).get("context_pos", False),
-                          keypoints=meta.get("policy_config", {}).get("keypoints", 0))
+                          # runs from before these options were built without them
+                          context_pos=pc.get("context_pos", False), keypoints=pc.get("keypoints", 0))
     policy.load_state_dict(load_file(str(weights)))
     policy.to(device).eval()
     policy.run_config = cfg

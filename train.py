@@ -288,8 +288,10 @@ def load_checkpoint(cfg: Config, model, opt) -> int:
     bad = [f"{k}: checkpoint has {old.get(k)!r}, this run asks for {getattr(cfg, k)!r}"
            for k in ARCH_KEYS if old.get(k) != getattr(cfg, k)]
     now = json.loads(json.dumps(dataclasses.asdict(model.config)))  # compare in JSON form
-    bad += [f"policy {k}: checkpoint has {v!r}, this run builds {now.get(k)!r}"
-            for k, v in state.get("policy_config", {}).items() if now.get(k) != v]
+    saved = state.get("policy_config", {})
+    # both directions: a checkpoint from before an architecture option existed has no entry for it
+    bad += [f"policy {k}: checkpoint has {saved.get(k, '(absent)')!r}, this run builds {now.get(k, '(absent)')!r}"
+            for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
     if bad:
         raise SystemExit(f"refusing to resume from {d}: incompatible configuration\n  " + "\n  ".join(bad))
     for name in ("model.safetensors", "optim.safetensors"):

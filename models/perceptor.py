@@ -22,6 +22,13 @@ __all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP"
 POSITION_REP = "1xR1 + 1xR2 + 1xR3 + 4x0"
 
 
+def unit_patch_centers(n: int, dtype=torch.float32) -> torch.Tensor:
+    """``cyclic.patch_centers(n) / (n/2)``: ``(N, 2)`` token centres (x right, y up) in units of
+    the image half-width, so the grid spans [-1, 1]^2; rotating the grid by tau(g) rotates them
+    by R(g theta) (exactly for u | 4)."""
+    return (patch_centers(n) / (n / 2.0)).to(dtype)
+
+
 def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
     """Polar Fourier features of the n x n patch centres, ``(N, 10)``, rep :data:`POSITION_REP`.
 
@@ -36,8 +43,7 @@ def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
     over context tokens, so without it a token's position is only as recoverable as the frozen
     ViT keeps it in the features.
     """
-    from cyclic import patch_centers
-    p = patch_centers(n).double() / (n / 2.0)
+    p = unit_patch_centers(n, torch.float64)
     r = p.norm(dim=1)
     phi = torch.atan2(p[:, 1], p[:, 0])
     cols = [r * torch.cos(phi), r * torch.sin(phi), r * torch.cos(2 * phi), r * torch.sin(2 * phi),
@@ -222,7 +228,7 @@ class SpatialKeypoints(nn.Module):
 
     ``(B, N, D)`` patch tokens of an n x n grid -> ``(B, 2K)``: for every keypoint channel c,
     ``w_c = softmax_i(l_c(LN(z_i)))`` over the N tokens and ``p_c = sum_i w_ci pos_i`` with
-    ``pos_i = patch_centers(n)_i / (n/2)`` (x right, y up, image half-width = 1).  Layout
+    ``pos_i`` = :func:`unit_patch_centers` (x right, y up, image half-width = 1).  Layout
     ``[x_1, y_1, x_2, y_2, ...]``: K blocks of the rho_1 representation ``"K x R1"`` -- a
     rotation of the token grid rotates every keypoint (exactly when the logits rotate with
     the grid).  Attention over context tokens must *learn* to locate an object; this readout
@@ -234,7 +240,7 @@ class SpatialKeypoints(nn.Module):
         self.keypoints, self.n = keypoints, n
         self.norm = nn.LayerNorm(dim)
         self.logits = nn.Linear(dim, keypoints)
-        self.register_buffer("pos", (patch_centers(n) / (n / 2.0)).float(), persistent=False)
+        self.register_buffer("pos", unit_patch_centers(n), persistent=False)
 
     def forward(self, z):
         if z.ndim != 3 or z.shape[1] != self.n * self.n:
@@ -262,7 +268,7 @@ class RegularSpatialKeypoints(nn.Module):
         self.fields, self.keypoints, self.u, self.n = fields, keypoints, u, n
         self.norm = RegularLayerNorm(fields, u)
         self.logits = RegularLinear(fields, keypoints, u)
-        self.register_buffer("pos", (patch_centers(n) / (n / 2.0)).float(), persistent=False)
+        self.register_buffer("pos", unit_patch_centers(n), persistent=False)
         th = -2 * torch.pi * torch.arange(u, dtype=torch.float64) / u
         rot = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
         self.register_buffer("rot", rot.float(), persistent=False)  # (u, 2, 2): R(-k theta)

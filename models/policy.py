@@ -237,7 +237,7 @@ class Policy(nn.Module):
         extra = self.keypoint_head(z[:, :N]) if self.keypoint_head is not None else None
         if self.config.context_pos:
             z = torch.cat([z[:, :N] + self.ctx_pos(self._pos_feats)[None], z[:, N:]], dim=1)
-        nv = features["tokens"].shape[1] + features["wrist"].shape[1]
+        nv = N + features["wrist"].shape[1]
         valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), mask], 1)
         return z, valid, None, None, extra
 

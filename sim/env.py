@@ -473,10 +473,11 @@ class TabletopEnv(gym.Env):
         m, t = self.spec_task.mover, self.spec_task.dest
         dxy = float(np.linalg.norm(pos[m, :2] - pos[t, :2]))
         released = self._grip < 0.0
-        if self.task in ("place", "pick_place"):
+        dest_kind = self.spec_task.kinds[t]  # the criterion depends on what the object goes onto
+        if dest_kind == "pad":  # place, pick_place
             on = pos[m, 2] < 2 * S.PAD_HALF[1] + S.BLOCK_HALF + 0.01
             return bool(dxy < 0.03 and on and released)
-        if self.task == "stack":
+        if dest_kind == "block":  # stack
             on = abs(pos[m, 2] - pos[t, 2] - 2 * S.BLOCK_HALF) < 0.01
             base_down = pos[t, 2] < S.BLOCK_HALF + 0.01
             return bool(dxy < 0.02 and on and base_down and released)

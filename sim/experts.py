@@ -100,9 +100,10 @@ class Expert:
         dest_xy = dp[:2] + rot2(dyaw) @ self.place_eps
         self.place_xy = dest_xy - off_xy
         self.place_yaw = cur[3] + turn
-        if self.spec.name in ("place", "pick_place"):
+        dest_kind = self.spec.kinds[self.spec.dest]
+        if dest_kind == "pad":  # place, pick_place
             rest_z = 2 * S.PAD_HALF[1] + S.BLOCK_HALF
-        elif self.spec.name == "stack":
+        elif dest_kind == "block":  # stack
             rest_z = dp[2] + 2 * S.BLOCK_HALF
         else:
             rest_z = S.BAR_HALF[2]

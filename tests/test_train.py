@@ -58,6 +58,19 @@ def test_rerun_resumes_and_refuses_incompatible(shared, capsys):
         train.main(tiny_args(shared, shared["root"] / "run-empty", steps=2) + ["--resume"])
 
 
+def test_refuses_checkpoint_from_before_an_architecture_option(shared):
+    """A checkpoint whose policy config lacks a field (written before the option existed) is
+    refused with the field named, not crashed on in load_state_dict."""
+    out = shared["root"] / "run-old-format"
+    train.main(tiny_args(shared, out, steps=2))
+    sj = out / "ckpt" / "state.json"
+    state = json.loads(sj.read_text())
+    del state["policy_config"]["keypoints"]
+    sj.write_text(json.dumps(state))
+    with pytest.raises(SystemExit, match=r"policy keypoints: checkpoint has '\(absent\)', this run builds 8"):
+        train.main(tiny_args(shared, out, steps=4))
+
+
 def test_kill_and_resume(shared):
     out = shared["root"] / "run-kill"
     train.main(tiny_args(shared, out, steps=1))  # data, backbone and cache exist from here on
