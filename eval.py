@@ -167,7 +167,8 @@ def cmd_success(a):
     for run in a.run:
         pol = load_policy(run, a.device)
         out[run] = evaluate_success(pol, run_tasks(pol, a.tasks), a.episodes, a.workers, a.device,
-                                    math.radians(a.rotation), n_action_steps=a.n_action_steps, video_dir=a.video)
+                                    math.radians(a.rotation), env_kwargs=training_scene_kwargs(pol, narrow=False),
+                                    n_action_steps=a.n_action_steps, video_dir=a.video)
     if a.json:
         print(json.dumps({"command": "success", "results": out}))
         return
@@ -179,14 +180,18 @@ def cmd_success(a):
                   f"CI [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}]  mean length {x['mean_length']:.1f}")
 
 
-def training_scene_kwargs(pol) -> dict:
+def training_scene_kwargs(pol, narrow: bool | None = None) -> dict:
     """Env kwargs that draw scenes from the run's training distribution: the narrow sector/yaw
-    range for ``--narrow`` runs (train.NARROW_SECTOR / NARROW_YAW), the full table otherwise."""
-    if not pol.run_config.get("narrow"):
-        return {}
+    range for ``--narrow`` runs (train.NARROW_SECTOR / NARROW_YAW), the full table otherwise
+    (``narrow=False`` forces the full table), with the run's gripper start disk (runs from
+    before ``--start-radius`` existed started at the centre: 0)."""
     from sim.collect import narrow_kwargs
     from train import NARROW_SECTOR, NARROW_YAW
-    return narrow_kwargs(NARROW_SECTOR, NARROW_YAW)
+    rc = pol.run_config
+    narrow = bool(rc.get("narrow")) if narrow is None else narrow
+    kw = narrow_kwargs(NARROW_SECTOR, NARROW_YAW) if narrow else {}
+    kw["start_radius"] = float(rc.get("start_radius", 0.0))
+    return kw
 
 
 def cmd_rotation(a):

@@ -48,6 +48,7 @@ class Config:
     cache_dir: str = "cache"          # frozen-backbone features, keyed by weights + data
     steps: int = 2000
     batch_size: int = 64
+    noise_samples: int = 4            # (noise, flow time) draws per observation; the context is shared
     lr: float = 6e-4
     weight_decay: float = 1e-4
     warmup: int = 100
@@ -69,6 +70,7 @@ class Config:
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
                                       # x > 0 (sector -90..90 deg) with yaws in -20..20 deg
+    start_radius: float = 0.10        # gripper starts above a random point of this disk (0 = table centre)
     # evaluation at the end
     eval_episodes: int = 20
     eval_workers: int = 2
@@ -96,6 +98,10 @@ def parse_args(argv=None) -> Config:
         p.error(f"--group-order must be >= 1, got {cfg.group_order}")
     if not 0 < cfg.data_fraction <= 1:
         p.error(f"--data-fraction must be in (0, 1], got {cfg.data_fraction}")
+    if cfg.noise_samples < 1:
+        p.error(f"--noise-samples must be >= 1, got {cfg.noise_samples}")
+    if not 0 <= cfg.start_radius <= 0.2:
+        p.error(f"--start-radius must be in [0, 0.2] (the workspace disk), got {cfg.start_radius}")
     return cfg
 
 
@@ -155,11 +161,22 @@ class Progress:
 # ----------------------------------------------------------------------------- data
 
 
-def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
-    """Dataset directories, one per task; collected with the scripted expert if missing."""
-    import sim
-    from sim.collect import collect, narrow_kwargs
+def scene_kwargs(cfg: Config, narrow: bool | None = None) -> dict:
+    """``TabletopEnv`` kwargs of the run's scenes: the narrow sector/yaw range for ``--narrow``
+    runs, and the gripper's start disk."""
+    from sim.collect import narrow_kwargs
+    kw = narrow_kwargs(NARROW_SECTOR, NARROW_YAW) if (cfg.narrow if narrow is None else narrow) else {}
+    kw["start_radius"] = cfg.start_radius
+    return kw
 
+
+def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
+    """Dataset directories, one per task; collected with the scripted expert if missing.
+    An existing dataset drawn from other scenes (sector, yaws, gripper start) is refused."""
+    import sim
+    from sim.collect import collect
+
+    kw = scene_kwargs(cfg)
     dirs = []
     for t in tasks:
         d = Path(cfg.data_dir) / f"{t}-{cfg.control}{'-narrow' if cfg.narrow else ''}"
@@ -167,10 +184,15 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
         if is_main():
             have = 0
             if (d / "index.json").exists():
-                have = len(sim.data.read_index(d)["episodes"])
+                index = sim.data.read_index(d)
+                have = len(index["episodes"])
+                old = dict(index.get("env_kwargs") or {})
+                old.setdefault("start_radius", 0.0)  # datasets from before the option started at the centre
+                if old != kw:
+                    raise SystemExit(f"dataset {d} was collected with scene settings {old}, this run asks for "
+                                     f"{kw}: delete the directory (or pass --data-dir elsewhere) to recollect")
             if have < cfg.episodes:
                 log(f"collecting {cfg.episodes} demos of {t} into {d} ...")
-                kw = narrow_kwargs(NARROW_SECTOR, NARROW_YAW) if cfg.narrow else {}
                 summary = collect(t, cfg.episodes, d, control=cfg.control, env_kwargs=kw)
                 log(json.dumps(summary))
     if dist.is_initialized():
@@ -384,7 +406,7 @@ def main(argv=None):
             gr["lr"] = lr_at(step)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss, info = model(batch)
+            loss, info = model(batch, noise_samples=cfg.noise_samples)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
@@ -416,7 +438,7 @@ def main(argv=None):
         from eval import evaluate_success
         policy.eval()
         res = evaluate_success(policy, tasks, episodes=cfg.eval_episodes, workers=cfg.eval_workers,
-                               device=device)
+                               device=device, env_kwargs=scene_kwargs(cfg, narrow=False))
         atomic_write_text(json.dumps(res, indent=1), out / "eval.json")
         for t, r in res["tasks"].items():
             log(f"success {t}: {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} "

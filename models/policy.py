@@ -269,10 +269,18 @@ class Policy(nn.Module):
         b = torch.distributions.Beta(torch.tensor(c.beta_alpha), torch.tensor(c.beta_beta)).sample((B,))
         return ((c.beta_s - b) / c.beta_s).clamp(0.0, 1.0).to(device)
 
-    def forward(self, batch: dict):
+    def forward(self, batch: dict, noise_samples: int = 1):
         """Flow-matching loss, Eq. (flow_loss): ``E || v(a_k, k, z, s) - (a - eps) ||^2`` (mean
-        over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``."""
+        over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``.
+
+        ``noise_samples`` = n draws n pairs (eps, k) per observation: the context (perceptor,
+        fusion, keypoints) is computed once and repeated n times for the action head, so the
+        loss estimate has n times lower variance for the price of the action head only
+        (the design notes' working prototype used 4)."""
         self._check_fitted()
+        n = int(noise_samples)
+        if n < 1:
+            raise ValueError(f"noise_samples must be >= 1, got {noise_samples!r}")
         a = _tensor(batch["actions"], "actions").to(self._top_mask.device)
         if a.ndim != 3 or a.shape[1:] != (self.config.horizon, self.action_dim):
             raise ValueError(f"actions must be (B, {self.config.horizon}, {self.action_dim}) for rep {self.action_rep}, "
@@ -282,13 +290,17 @@ class Policy(nn.Module):
         feats = self._features_from(batch, B)
         ctx, cmask, inv, imask, extra = self.context(feats, batch["instruction"], B)
         an = self.action_norm.normalize(a)
+        if n > 1:  # sample j of observation b sits at row b * n + j
+            rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
+            ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))
         eps = torch.randn_like(an)
-        k = self.sample_flow_time(B, device=an.device)
+        k = self.sample_flow_time(B * n, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
         v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra)
         err = (v - (an - eps)) ** 2
         if batch.get("action_pad") is not None:
             w = (~_tensor(batch["action_pad"], "action_pad", torch.bool).to(err.device))[..., None].float()
+            w = w.repeat_interleave(n, dim=0)
             loss = (err * w).sum() / (w.sum() * self.action_dim).clamp_min(1.0)
         else:
             loss = err.mean()

@@ -40,12 +40,13 @@ def collect(task, episodes, out, control="relative", image_size=64, workers=None
     training distribution) and are recorded in the index; resuming with different
     ones is refused."""
     from .data import DemoWriter
-    from .env import CONTROL_HZ, EVAL_SEED_BASE, task_spec
+    from .env import CONTROL_HZ, EVAL_SEED_BASE, START_RADIUS, task_spec
     spec = task_spec(task)
     if seed_start < 0 or seed_start + episodes > EVAL_SEED_BASE:
         raise ValueError(f"demo seeds must lie in [0, {EVAL_SEED_BASE}); got "
                          f"[{seed_start}, {seed_start + episodes})")
     env_kwargs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in (env_kwargs or {}).items()}
+    env_kwargs.setdefault("start_radius", START_RADIUS)  # recorded explicitly: its default changed once
     writer = DemoWriter(out, spec.name, control, image_size, CONTROL_HZ, episodes_per_shard,
                         env_kwargs=env_kwargs)
     done = writer.done_seeds

@@ -55,6 +55,7 @@ from . import scene as S
 STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"
 ACTION_REPS = {"relative": "1xR1 + 3x0", "absolute": "1xR1 + 1x0 + 1xR1 + 1x0"}
 EVAL_SEED_BASE = 1_000_000
+START_RADIUS = 0.10   # default radius of the gripper's random start disk (TabletopEnv start_radius)
 TRAIN_SEED_MAX = 999_999
 
 CONTROL_HZ = 10
@@ -190,12 +191,17 @@ class TabletopEnv(gym.Env):
         rotation: default whole-scene rotation (radians) applied after sampling; overridden by
             ``reset(options={"rotation": theta})``. Seed s with rotation theta is exactly
             ``rotate_state`` of seed s without rotation.
+        start_radius: the gripper starts at height 0.2 above a point drawn uniformly (in area)
+            from the disk of this radius, at a polar angle in ``sector`` (default
+            ``START_RADIUS``; 0 = always above the table centre, the behaviour before it existed).
+            A random start keeps the gripper position from telling a policy where the target
+            is once the first action has been taken (the "copycat" shortcut, see RESULTS.md).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, task="pick_place", control="relative", image_size=64, render_mode=None,
-                 max_steps=None, sector=None, yaw_range=None, rotation=0.0):
+                 max_steps=None, sector=None, yaw_range=None, rotation=0.0, start_radius=None):
         if control not in ACTION_REPS:
             raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
         if render_mode not in (None, "rgb_array"):
@@ -209,6 +215,10 @@ class TabletopEnv(gym.Env):
         self.sector = tuple(sector) if sector is not None else (0.0, 2 * np.pi)
         self.yaw_range = tuple(yaw_range) if yaw_range is not None else (0.0, 2 * np.pi)
         self.default_rotation = float(rotation)
+        self.start_radius = float(START_RADIUS if start_radius is None else start_radius)
+        if not 0.0 <= self.start_radius <= S.WORKSPACE_RADIUS:
+            raise ValueError(f"start_radius must be in [0, {S.WORKSPACE_RADIUS}] (the workspace disk), "
+                             f"got {start_radius!r}")
 
         self.model = mujoco.MjModel.from_xml_string(S.build_xml(list(self.spec_task.kinds)))
         self.data = mujoco.MjData(self.model)
@@ -346,7 +356,11 @@ class TabletopEnv(gym.Env):
             d.qpos[qa:qa + 3] = [pos[i, 0], pos[i, 1], S.KINDS[kind]["height"] + 1e-4]
             d.qpos[qa + 3:qa + 7] = _yaw_quat(float(yaw[i]))
             self.model.geom_rgba[g, :3] = S.COLORS[self._colors[i]]
-        self._target = np.array([0.0, 0.0, 0.20, float(wrap_angle(ee_yaw))])
+        sx = sy = 0.0
+        if self.start_radius > 0:  # drawn after everything else: start_radius=0 reproduces old seeds
+            r0, a0 = self.start_radius * math.sqrt(rng.uniform()), rng.uniform(*self.sector)
+            sx, sy = r0 * math.cos(a0), r0 * math.sin(a0)
+        self._target = np.array([sx, sy, 0.20, float(wrap_angle(ee_yaw))])
         self._grip = -1.0
         self._apply_mocap(self._target)
         d.qpos[self._ee_qpos:self._ee_qpos + 3] = self._target[:3]

@@ -152,6 +152,30 @@ def test_narrow_distribution_options():
         assert np.all(np.linalg.norm(info["object_pos"][:, :2], axis=1) <= S.POS_RADIUS + 1e-6)
 
 
+def test_gripper_start_disk():
+    """The gripper starts above a random point of the start disk (in the scene's sector), the
+    same for a given seed; start_radius=0 is the table centre and keeps the object layout."""
+    env = sim.TabletopEnv("place", sector=(0.0, math.pi / 2))
+    starts = []
+    for s in range(20):
+        obs, _ = env.reset(seed=s)
+        xy = obs["state"][:2]
+        assert np.linalg.norm(xy) <= sim.env.START_RADIUS + 1e-6
+        assert xy[0] >= -1e-6 and xy[1] >= -1e-6
+        assert obs["state"][2] == pytest.approx(0.2, abs=2e-3)
+        starts.append(xy)
+    assert np.std(np.stack(starts), axis=0).min() > 0.01          # really spread out
+    o1, _ = env.reset(seed=3)
+    np.testing.assert_allclose(o1["state"][:2], starts[3], atol=1e-6)
+    c = sim.TabletopEnv("place", sector=(0.0, math.pi / 2), start_radius=0.0)
+    oc, ic = c.reset(seed=3)
+    np.testing.assert_allclose(oc["state"][:2], 0.0, atol=1e-6)
+    _, i1 = env.reset(seed=3)
+    np.testing.assert_array_equal(ic["object_pos"], i1["object_pos"])  # same layout either way
+    with pytest.raises(ValueError, match="start_radius"):
+        sim.TabletopEnv("place", start_radius=0.5)
+
+
 # ----------------------------------------------------------------------------- camera geometry
 def test_top_camera_orientation_and_framing():
     """Image right = world +x, image up = world +y; workspace inside the inscribed circle."""

@@ -134,4 +134,21 @@ def test_rotation_eval_draws_scenes_from_the_training_distribution():
     kw = ev.training_scene_kwargs(types.SimpleNamespace(run_config={"narrow": True}))
     assert kw["sector"] == [math.radians(x) for x in NARROW_SECTOR]
     assert kw["yaw_range"] == [math.radians(x) for x in NARROW_YAW]
-    assert ev.training_scene_kwargs(types.SimpleNamespace(run_config={"narrow": False})) == {}
+    # runs from before --start-radius existed started at the table centre
+    assert ev.training_scene_kwargs(types.SimpleNamespace(run_config={"narrow": False})) == {"start_radius": 0.0}
+    rc = {"narrow": True, "start_radius": 0.1}
+    assert ev.training_scene_kwargs(types.SimpleNamespace(run_config=rc), narrow=False) == {"start_radius": 0.1}
+    assert ev.training_scene_kwargs(types.SimpleNamespace(run_config=rc))["start_radius"] == 0.1
+
+
+def test_dataset_from_other_scenes_is_refused(tmp_path):
+    """A dataset collected with another gripper start disk is not silently reused."""
+    import pytest
+
+    import sim
+    from train import Config, ensure_data
+    sim.collect.collect("place", 1, tmp_path / "place-relative", workers=1, progress=False,
+                        env_kwargs={"start_radius": 0.0})
+    with pytest.raises(SystemExit, match="start_radius"):
+        ensure_data(Config(data_dir=str(tmp_path), episodes=1, start_radius=0.1), ["place"])
+    assert ensure_data(Config(data_dir=str(tmp_path), episodes=1, start_radius=0.0), ["place"])
