@@ -48,7 +48,7 @@ class Config:
     cache_dir: str = "cache"          # frozen-backbone features, keyed by weights + data
     steps: int = 2000
     batch_size: int = 64
-    noise_samples: int = 4            # (noise, flow time) draws per observation; the context is shared
+    noise_samples: int = 2            # (noise, flow time) draws per observation; the context is shared
     lr: float = 6e-4
     weight_decay: float = 1e-4
     warmup: int = 100
