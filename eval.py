@@ -48,7 +48,8 @@ def load_policy(run: str | Path, device="cpu"):
                           horizon=cfg["horizon"], fields=cfg["fields"], depth=cfg["depth"], heads=cfg["heads"],
                           flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
                           # runs from before these options were built without them
-                          context_pos=pc.get("context_pos", False), keypoints=pc.get("keypoints", 0))
+                          context_pos=pc.get("context_pos", False), keypoints=pc.get("keypoints", 0),
+                          focus_aux=pc.get("focus_aux", False))
     policy.load_state_dict(load_file(str(weights)))
     policy.to(device).eval()
     policy.run_config = cfg

@@ -67,6 +67,8 @@ class Config:
     depth: int = 4
     heads: int = 4
     keypoints: int = 8                # spatial-softmax keypoint channels (0 = none; see models.perceptor)
+    focus_aux: bool = True            # auxiliary loss: keypoints -> xy of the named object and destination
+    focus_weight: float = 1.0         # weight of that loss (models.policy.Policy.forward)
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
                                       # x > 0 (sector -90..90 deg) with yaws in -20..20 deg
@@ -269,6 +271,7 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
         "actions": t(dataset.actions[chunk]).to(device),
         "action_pad": t(pad).to(device),
         "instruction": [dataset.instructions[dataset.frame_episode[i]] for i in idx],
+        "focus_xy": t(dataset.focus_xy[idx]).to(device),
     }
 
 
@@ -369,7 +372,8 @@ def main(argv=None):
     backbone = ensure_backbone(cfg, dataset)
     policy = build_policy(cfg.variant, group_order=cfg.group_order, control=cfg.control, backbone=backbone,
                           horizon=cfg.horizon, fields=cfg.fields, depth=cfg.depth, heads=cfg.heads,
-                          flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps, keypoints=cfg.keypoints)
+                          flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps, keypoints=cfg.keypoints,
+                          focus_aux=cfg.focus_aux and cfg.keypoints > 0)
     policy.fit_normalizer(dataset.state, dataset.actions)
     feats = feature_cache(cfg, policy, dataset, dirs)
     policy.to(device)
@@ -406,7 +410,7 @@ def main(argv=None):
             gr["lr"] = lr_at(step)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss, info = model(batch, noise_samples=cfg.noise_samples)
+            loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
@@ -418,8 +422,9 @@ def main(argv=None):
                 dist.all_reduce(lval, op=dist.ReduceOp.AVG)
             bar.update(done, float(lval))
             if metrics:
+                extra = {k: v for k, v in info.items() if k != "loss"}  # e.g. focus_loss (this rank)
                 metrics.write(json.dumps({"step": done, "loss": float(lval), "grad_norm": float(gnorm),
-                                          "lr": lr_at(step), "time": round(time.time() - t0, 2)}) + "\n")
+                                          "lr": lr_at(step), "time": round(time.time() - t0, 2), **extra}) + "\n")
                 metrics.flush()
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
             save_checkpoint(cfg, policy, opt, done)

@@ -54,6 +54,9 @@ __all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_policy", 
 VARIANTS = ("baseline", "equiactor", "equivla")
 
 
+FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
+
+
 @dataclass
 class PolicyConfig:
     """Everything needed to rebuild a policy (JSON-serialisable via ``dataclasses.asdict``)."""
@@ -78,6 +81,7 @@ class PolicyConfig:
     backbone: dict = field(default_factory=dict)
     context_pos: bool = True  # add a (equivariant, for EquiVLA) position embedding to the visual context tokens
     keypoints: int = 8        # spatial-softmax keypoint channels fed to the state token (0 = none)
+    focus_aux: bool = False   # auxiliary head: keypoints -> xy of the object to move and of its destination
 
 
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
@@ -163,6 +167,18 @@ class Policy(nn.Module):
                 self.ctx_pos = EquivariantLinear(Rep(POSITION_REP, self.u), Rep.regular(self.u, c.fields), bias=False)
             else:
                 self.ctx_pos = nn.Linear(self._pos_feats.shape[1], Dc, bias=False)
+        # Auxiliary supervision (training only, not in the paper): predict the demo's privileged
+        # ``focus_xy`` (object to move, destination: two rho_1 vectors) from the keypoints, so the
+        # keypoint readout learns to find the objects the instruction names.  Equivariant
+        # (extra rep -> 2xR1) for the equivariant heads; a plain linear map for the baseline.
+        self.focus_head = None
+        if c.focus_aux:
+            if not K:
+                raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints)")
+            if c.variant == "baseline":
+                self.focus_head = nn.Linear(2 * K, 4)
+            else:
+                self.focus_head = EquivariantLinear(self.actor.extra_rep, Rep("2xR1", self.u))
         self.register_buffer("_top_mask", circular_mask(backbone.image_size), persistent=False)
         self._queue = deque()
 
@@ -269,7 +285,7 @@ class Policy(nn.Module):
         b = torch.distributions.Beta(torch.tensor(c.beta_alpha), torch.tensor(c.beta_beta)).sample((B,))
         return ((c.beta_s - b) / c.beta_s).clamp(0.0, 1.0).to(device)
 
-    def forward(self, batch: dict, noise_samples: int = 1):
+    def forward(self, batch: dict, noise_samples: int = 1, focus_weight: float = 1.0):
         """Flow-matching loss, Eq. (flow_loss): ``E || v(a_k, k, z, s) - (a - eps) ||^2`` (mean
         over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``.
 
@@ -293,6 +309,12 @@ class Policy(nn.Module):
         if n > 1:  # sample j of observation b sits at row b * n + j
             rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
             ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))
+        aux = None
+        if self.focus_head is not None and batch.get("focus_xy") is not None:
+            # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres; extra is
+            # taken before the noise-sample repetition (one prediction per observation)
+            tgt = _tensor(batch["focus_xy"], "focus_xy").to(an.device).reshape(B, 4) / FOCUS_SCALE
+            aux = ((self.focus_head(extra[::n] if n > 1 else extra) - tgt) ** 2).mean()
         eps = torch.randn_like(an)
         k = self.sample_flow_time(B * n, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
@@ -304,7 +326,11 @@ class Policy(nn.Module):
             loss = (err * w).sum() / (w.sum() * self.action_dim).clamp_min(1.0)
         else:
             loss = err.mean()
-        return loss, {"loss": float(loss.detach())}
+        info = {"loss": float(loss.detach())}
+        if aux is not None:
+            info["focus_loss"] = float(aux.detach())
+            loss = loss + focus_weight * aux
+        return loss, info
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

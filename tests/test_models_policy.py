@@ -129,3 +129,37 @@ def test_bad_inputs():
     q = build_policy("baseline", 4, fields=4, depth=1, heads=2, horizon=4, backbone_kwargs=BK)
     with pytest.raises(ValueError, match="normaliser not fitted"):
         q(b)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_noise_samples_and_focus_aux(variant):
+    """Several noise samples per observation share one context (loss still finite, gradients
+    reach the context); the auxiliary focus head adds its loss and learns on one batch; for
+    EquiVLA C_4 the focus prediction is exactly equivariant (keypoints are exact for u | 4)."""
+    from cyclic import Rep, rotate_image
+
+    p = _policy(variant, keypoints=2, focus_aux=True).train()
+    b = dict(_batch(), focus_xy=torch.randn(3, 2, 2) * 0.1)
+    opt = torch.optim.AdamW([q for q in p.parameters() if q.requires_grad], lr=3e-3)
+    aux = []
+    for _ in range(25):
+        loss, info = p(b, noise_samples=3)
+        assert loss.item() > info["loss"]  # total = flow + focus
+        opt.zero_grad(); loss.backward(); opt.step()
+        aux.append(info["focus_loss"])
+    assert aux[-1] < 0.9 * aux[0]
+    with pytest.raises(ValueError, match="noise_samples"):
+        p(b, noise_samples=0)
+    with pytest.raises(ValueError, match="keypoints"):
+        _policy(variant, keypoints=0, focus_aux=True)
+    if variant == "equivla":
+        p.eval()
+        top = b["top"].permute(0, 3, 1, 2).float() / 255
+        rep = Rep("2xR1", 4)
+        with torch.no_grad():
+            def pred(img):
+                f = p.encode_frames(img, b["wrist"])
+                return p.focus_head(p.context(f, b["instruction"], 3)[4])
+            y = pred(top)
+            for g in range(4):
+                torch.testing.assert_close(pred(rotate_image(top, g, 4)), rep.act(g, y), atol=1e-4, rtol=1e-4)
