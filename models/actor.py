@@ -57,7 +57,63 @@ def _ctx_mask(mask, heads):
     return None if mask is None else mask.bool()[:, None, None, :]
 
 
+def _split_heads(t, heads):
+    # (B, L, heads * dh) -> (B, heads, L, dh), as cyclic.nn's attention modules split heads
+    return t.unflatten(-1, (heads, t.shape[-1] // heads)).transpose(1, 2)
+
+
+def _merge_heads(t):
+    return t.transpose(1, 2).flatten(-2)
+
+
+def memo_context_kv(owner, ctx, modules, project):
+    """``project(ctx)`` -- the cross-attention keys/values of the (constant) context -- memoised
+    on ``owner`` across the Euler steps of one action chunk.
+
+    Only without autograd (inference; training always recomputes) and not while compiling or
+    for inference-mode tensors (no version counter).  The memo holds a reference to ``ctx``
+    itself and is reused only for the *same* tensor object with an unchanged version counter,
+    the same parameters of ``modules`` (data pointer and version: an optimizer step or
+    ``load_state_dict`` invalidates it) and the same autocast state, so it always returns what
+    ``project(ctx)`` would.  A plain attribute, not a buffer: the state_dict is unchanged."""
+    if torch.compiler.is_compiling():
+        return project(ctx)
+    if torch.is_grad_enabled() or ctx.is_inference():
+        if owner.__dict__.get("_kv_memo") is not None:
+            owner._kv_memo = None
+        return project(ctx)
+    dev = ctx.device.type
+    key = (ctx._version, torch.is_autocast_enabled(dev), torch.get_autocast_dtype(dev),
+           tuple((p.data_ptr(), p._version, p.dtype, p.device) for m in modules for p in m.parameters()))
+    memo = owner.__dict__.get("_kv_memo")
+    if memo is None or memo[0] is not ctx or memo[1] != key:
+        memo = (ctx, key, project(ctx))
+        owner._kv_memo = memo
+    return memo[2]
+
+
 class EquiActorLayer(nn.Module):
+    """adaLN -> cross-attention to the context, adaLN -> self-attention, adaLN -> MLP (residual).
+
+    The cross-attention is computed here from the submodules of ``self.cross`` (the same
+    function as ``self.cross(h, ctx, attn_mask)``) for three performance reasons:
+
+    * the context keys/values are the same at every Euler step of a chunk, so at inference
+      they are computed once per chunk (:func:`memo_context_kv`);
+    * invariant context (:class:`cyclic.InvariantQKAttention`): V = trivial -> regular is
+      constant over the group axis of every field (the only equivariant maps from a trivial
+      rep into a regular field), so attention is taken over the ``fields`` distinct V channels
+      and the result broadcast over the group axis -- u times less V work, and Q/K/V head widths
+      equal, which keeps ``scaled_dot_product_attention`` on its fused kernel instead of the
+      (copy-heavy) math fallback it takes for mismatched head widths;
+    * equivariant context with lifted invariant tokens, passed as ``ctx = (regular tokens,
+      invariant fields)`` by :meth:`EquiActor.velocity`: a lifted token is constant over the
+      group axis of every field, and a block-circulant map sends constant fields to constant
+      fields (through the row sums of its circulant blocks), so its keys/values are computed
+      from the ``ctx_fields`` distinct values and broadcast -- u^2 times less work for those
+      tokens.
+    """
+
     def __init__(self, fields, heads, u, cond_dim, context, ctx_fields, ctx_dim):
         super().__init__()
         self.context = context
@@ -70,10 +126,44 @@ class EquiActorLayer(nn.Module):
         self.self_attn = RegularMultiheadAttention(fields, heads, u)
         self.n3 = RegularAdaLayerNorm(fields, u, cond_dim)
         self.mlp = RegularMLP(fields, 2 * fields, fields, u)
-        self.heads = heads
+        self.heads, self.u = heads, u
+        self.ctx_width = ctx_fields * u if context == "equivariant" else ctx_dim
+
+    def _context_kv(self, ctx):
+        a, h, u = self.cross, self.heads, self.u
+        if self.context == "invariant":
+            W, b = a.v.dense_weight(), a.v.dense_bias()  # (fields*u, ctx_dim); the u rows of a field are equal
+            v = F.linear(ctx, W[::u], None if b is None else b[::u])  # (B, S, fields)
+            return _split_heads(a.k(ctx), h), _split_heads(v, h)
+        if not isinstance(ctx, tuple):
+            return _split_heads(a.k(ctx), h), _split_heads(a.v(ctx), h)
+        reg, inv = ctx  # (B, S1, ctx_fields*u) regular, (B, S2, ctx_fields): the constant fields inv (x) 1_u
+        kv = []
+        for lin in (a.k, a.v):
+            W, b = lin.dense_weight(), lin.dense_bias()
+            Ws = W[::u].unflatten(1, (-1, u)).sum(-1)  # (fields, ctx_fields): row sums of the circulant blocks
+            const = F.linear(inv, Ws, None if b is None else b[::u]).repeat_interleave(u, dim=-1)
+            kv.append(_split_heads(torch.cat([F.linear(reg, W, b), const], 1), h))
+        return tuple(kv)
 
     def forward(self, x, c, ctx, ctx_mask):
-        x = x + self.cross(self.n1(x, c), ctx, attn_mask=_ctx_mask(ctx_mask, self.heads))
+        a = self.cross
+        if isinstance(ctx, tuple):  # (regular, invariant fields) from EquiActor.velocity
+            if ctx[0].shape[-1] != self.ctx_width or ctx[1].shape[-1] != self.ctx_width // self.u:
+                raise ValueError(f"EquiActor layer expected context parts of widths {self.ctx_width} and "
+                                 f"{self.ctx_width // self.u}, got {tuple(ctx[0].shape)} and {tuple(ctx[1].shape)}")
+            k, v = self._context_kv(ctx)
+        else:
+            if ctx.shape[-1] != self.ctx_width:
+                raise ValueError(f"EquiActor layer expected {self.context} context of width {self.ctx_width}, "
+                                 f"got {tuple(ctx.shape)}")
+            k, v = memo_context_kv(self, ctx, (a.k, a.v), self._context_kv)
+        q = _split_heads(a.q(self.n1(x, c)), self.heads)
+        y = _merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=_ctx_mask(ctx_mask, self.heads),
+                                                        dropout_p=a.dropout if a.training else 0.0))
+        if self.context == "invariant":
+            y = y.repeat_interleave(self.u, dim=-1)  # invariant fields -> constant regular fields
+        x = x + a.out(y)
         x = x + self.self_attn(self.n2(x, c))
         return x + self.mlp(self.n3(x, c))
 
@@ -145,12 +235,28 @@ class EquiActor(nn.Module):
             if self.inv_lift is None:
                 raise ValueError("this EquiActor was built with ctx_dim=0 and takes no invariant context")
             ctx = torch.cat([ctx, self.inv_lift(inv_context)], 1)
-            if mask is not None or inv_mask is not None:
-                B, dev = ctx.shape[0], ctx.device
-                m1 = mask if mask is not None else torch.ones(B, context.shape[1], dtype=torch.bool, device=dev)
-                m2 = inv_mask if inv_mask is not None else torch.ones(B, inv_context.shape[1], dtype=torch.bool, device=dev)
-                mask = torch.cat([m1.bool(), m2.bool()], 1)
+            mask = self._cat_masks(context, context_mask, inv_context, inv_mask)
         return ctx, mask
+
+    @staticmethod
+    def _cat_masks(context, mask, inv_context, inv_mask):
+        if mask is None and inv_mask is None:
+            return None
+        B, dev = context.shape[0], context.device
+        m1 = mask if mask is not None else torch.ones(B, context.shape[1], dtype=torch.bool, device=dev)
+        m2 = inv_mask if inv_mask is not None else torch.ones(B, inv_context.shape[1], dtype=torch.bool, device=dev)
+        return torch.cat([m1.bool(), m2.bool()], 1)
+
+    def _prepare_parts(self, context, context_mask, inv_context, inv_mask):
+        """Equivariant mode with invariant tokens: :meth:`prepare_context` with the lifted tokens
+        left as their ``ctx_fields`` invariant values (the lift is constant over the group axis);
+        the layers broadcast their keys/values (same function, less work)."""
+        if context.shape[-1] != self.ctx_fields * self.u:
+            return self.prepare_context(context, context_mask, inv_context, inv_mask)  # raises
+        lift = self.inv_lift[1]
+        W, b = lift.dense_weight(), lift.dense_bias()  # (ctx_fields*u, ctx_dim), the u rows of a field equal
+        inv = F.linear(self.inv_lift[0](inv_context), W[::self.u], None if b is None else b[::self.u])
+        return (self.ctx_norm(context), inv), self._cat_masks(context, context_mask, inv_context, inv_mask)
 
     def velocity_prepared(self, noisy, k, ctx, ctx_mask, state, extra=None):
         B, H, A = noisy.shape
@@ -175,7 +281,10 @@ class EquiActor(nn.Module):
         """Velocity field v_theta(a^k, k, z, s) (Eq. flow_loss / velocity_equivariance): (B, H, A).
         ``extra`` ``(B, extra_rep.dim)``: observation features of rep ``extra_rep`` (if built with one),
         encoded equivariantly into the state token."""
-        ctx, mask = self.prepare_context(context, context_mask, inv_context, inv_mask)
+        if self.context == "equivariant" and inv_context is not None and self.inv_lift is not None:
+            ctx, mask = self._prepare_parts(context, context_mask, inv_context, inv_mask)
+        else:
+            ctx, mask = self.prepare_context(context, context_mask, inv_context, inv_mask)
         return self.velocity_prepared(noisy, k, ctx, mask, state, extra)
 
     forward = velocity

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .actor import TimeEmbedding
+from .actor import TimeEmbedding, memo_context_kv
 
 __all__ = ["BaselineDiT"]
 
@@ -40,10 +40,17 @@ class Attention(nn.Module):
         self.q, self.k, self.v, self.out = (nn.Linear(dim, dim), nn.Linear(kv_dim, dim), nn.Linear(kv_dim, dim),
                                             nn.Linear(dim, dim))
 
-    def forward(self, x, ctx=None, attn_mask=None):
-        ctx = x if ctx is None else ctx
-        sp = lambda t: t.unflatten(-1, (self.heads, -1)).transpose(1, 2)
-        y = F.scaled_dot_product_attention(sp(self.q(x)), sp(self.k(ctx)), sp(self.v(ctx)), attn_mask=attn_mask)
+    def _split(self, t):
+        return t.unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+    def context_kv(self, ctx):
+        """Keys and values of ``ctx`` split into heads, ``(B, heads, S, dim / heads)`` each."""
+        return self._split(self.k(ctx)), self._split(self.v(ctx))
+
+    def forward(self, x, ctx=None, attn_mask=None, kv=None):
+        """``kv``: precomputed :meth:`context_kv` of ``ctx`` (then ``ctx`` is not used)."""
+        k, v = kv if kv is not None else self.context_kv(x if ctx is None else ctx)
+        y = F.scaled_dot_product_attention(self._split(self.q(x)), k, v, attn_mask=attn_mask)
         return self.out(y.transpose(1, 2).flatten(-2))
 
 
@@ -55,7 +62,9 @@ class DiTLayer(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
 
     def forward(self, x, c, ctx, mask):
-        x = x + self.cross(self.n1(x, c), ctx, None if mask is None else mask.bool()[:, None, None, :])
+        # the context keys/values are computed once per action chunk at inference (memo_context_kv)
+        kv = memo_context_kv(self, ctx, (self.cross.k, self.cross.v), self.cross.context_kv)
+        x = x + self.cross(self.n1(x, c), attn_mask=None if mask is None else mask.bool()[:, None, None, :], kv=kv)
         x = x + self.self_attn(self.n2(x, c))
         return x + self.mlp(self.n3(x, c))
 

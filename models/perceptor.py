@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cyclic import (EquivariantLinear, GroupPool, Rep, RegularLayerNorm, RegularLinear, align_all_tokens,
-                    patch_centers, rotate_all)
+                    patch_centers, rotate_all, rotate_image)
 
 __all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens",
            "patch_position_features", "POSITION_REP", "SpatialKeypoints", "RegularSpatialKeypoints"]
@@ -93,9 +93,10 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
         elems = sorted(torch.randperm(u, generator=generator)[:subset].tolist())
     else:
         elems = sorted({int(h) % u for h in subset})
-    xs = rotate_all(top, u, mask=mask)  # (B, u, 3, H, W)
-    if len(elems) < u:
-        xs = xs[:, elems]
+    if len(elems) == u:
+        xs = rotate_all(top, u, mask=mask)  # (B, u, 3, H, W)
+    else:  # rotate only the sampled elements (== rotate_all(top, u, mask=mask)[:, elems], bit exact)
+        xs = torch.stack([rotate_image(top, h, u, mask=mask) for h in elems], 1)
     f = vit(xs.flatten(0, 1))  # ONE batched call: (B*|S|, N, D)
     N, D = f.shape[-2], f.shape[-1]
     if N != n * n:
