@@ -6,7 +6,9 @@
 #   bash bench/reproduce.sh            # everything (several hours on 2 cores)
 #   QUEUE=a bash bench/reproduce.sh    # only queue a (or b)
 #
-# Task: "place" (one block, one pad), relative control, 100 demos, 2000 steps, lr 6e-4, C_8.
+# Task: "place" (one block, one pad), relative control, 100 demos, 2000 steps, lr 6e-4, C_8, and
+# train.py's defaults: random gripper start (radius 0.10), 2 noise samples per observation,
+# auxiliary focus loss on the keypoints.
 set -u
 cd "$(dirname "$0")/.."
 R=docs/results
@@ -33,11 +35,11 @@ narrow() {
 }
 
 # The frozen backbone used for every run below (fingerprint d1006dba2ebfd940 here) was pretrained by
-# train.py's first run on the pick_place, stack and align demos (1000 steps, seed 0); recreate it
-# the same way when missing.
+# train.py's first run on the pick_place, stack and align demos (1000 steps, seed 0), collected
+# before the random gripper start existed (start radius 0); recreate it the same way when missing.
 if [ ! -f checkpoints/backbone.safetensors ]; then
   for t in pick_place stack align; do
-    [ -f data/$t-relative/index.json ] || python3 -m sim.collect --task $t --episodes 100 --out data/$t-relative
+    [ -f data/$t-relative/index.json ] || python3 -m sim.collect --task $t --episodes 100 --start-radius 0 --out data/$t-relative
   done
   python3 -m models.pretrain --data data/pick_place-relative data/stack-relative data/align-relative \
     --steps 1000 --seed 0 --out checkpoints/backbone.safetensors
@@ -49,25 +51,27 @@ import sim
 from sim.collect import collect, narrow_kwargs
 from train import NARROW_SECTOR, NARROW_YAW
 import pathlib
-for d, kw in (('data/place-relative', {}), ('data/place-relative-narrow', narrow_kwargs(NARROW_SECTOR, NARROW_YAW))):
+for d, kw in (('data/place-relative', {'start_radius': 0.1}),
+              ('data/place-relative-narrow', dict(narrow_kwargs(NARROW_SECTOR, NARROW_YAW), start_radius=0.1))):
     if not (pathlib.Path(d) / 'index.json').exists():
         print(collect('place', 100, d, env_kwargs=kw, progress=False))
 "
 
+# Queues in priority order: seed 0 of every variant and the rotation-generalisation runs first.
 queue_a() {
   success runs/place-baseline-s0 --variant baseline --seed 0
   success runs/place-equiactor-s0 --variant equiactor --seed 0
-  success runs/place-baseline-s1 --variant baseline --seed 1
-  success runs/place-equiactor-s1 --variant equiactor --seed 1
   narrow runs/narrow-baseline --variant baseline
   narrow runs/narrow-equiactor --variant equiactor
+  success runs/place-baseline-s1 --variant baseline --seed 1
+  success runs/place-equiactor-s1 --variant equiactor --seed 1
   success runs/place-baseline-f0.1 --variant baseline --data-fraction 0.1
   success runs/place-baseline-f0.4 --variant baseline --data-fraction 0.4
 }
 queue_b() {
   success runs/place-equivla-s0 --variant equivla --seed 0
-  success runs/place-equivla-s1 --variant equivla --seed 1
   narrow runs/narrow-equivla --variant equivla
+  success runs/place-equivla-s1 --variant equivla --seed 1
   success runs/place-equivla-f0.1 --variant equivla --data-fraction 0.1
   success runs/place-equivla-f0.4 --variant equivla --data-fraction 0.4
   success runs/place-equivla-c4 --variant equivla --group-order 4

@@ -20,6 +20,23 @@ Block by block (a direct sum maps block to block):
 A bias is added only in the fixed subspace of rho_out (trivial coordinates, and a
 constant per regular field), the only place an equivariant bias can live.
 
+Two execution paths for regular -> regular (``path=`` of :class:`EquivariantLinear`):
+
+* ``"dense"``: expand ``w`` to the block-circulant ``(C_out*u, C_in*u)`` matrix W with
+  one ``index_select`` (the gradient is summed back along the circulant diagonals by a
+  gather + sum, see :func:`circulant_expand`) and call ``F.linear``; in inference
+  (no grad) W is memoised, so it costs exactly one ``nn.Linear`` call.
+* ``"fourier"``: the real DFT along the group axis diagonalises every circulant block
+  (``y[o] = sum_i w[o, i] (*) x[i]`` is a circular convolution, so
+  ``DFT(y)[o, f] = sum_i DFT(w)[o, i, f] DFT(x)[i, f]``): frequencies 0 and u/2 mix the
+  fields with a real ``C_out x C_in`` matrix, each other pair (f, u - f) with one complex
+  (2x2 real) matrix -- about ``2u`` instead of ``u^2`` multiply-adds per
+  ``(C_out, C_in)`` pair, see :func:`fourier_regular_linear`.
+* ``"auto"`` (default): ``"fourier"`` where it was measured faster on CPU (u >= 8 and
+  widths >= 512, or u >= 4 and widths >= 1024; see :func:`auto_path`), else
+  ``"dense"``.  Both paths compute the same function to float round-off, with the same
+  parameters and ``state_dict``.
+
 >>> import torch
 >>> from cyclic import Rep
 >>> lin = EquivariantLinear(Rep("2xreg", 8), Rep("3xreg", 8))
@@ -42,7 +59,10 @@ from torch import nn
 
 from .reps import Irrep, Rep, _canonical_rows
 
-__all__ = ["EquivariantLinear", "RegularLinear", "hom_basis"]
+__all__ = ["EquivariantLinear", "RegularLinear", "hom_basis", "circulant_expand", "fourier_regular_linear",
+           "auto_path", "fixed_subspace_basis", "PATHS"]
+
+PATHS = ("auto", "dense", "fourier")
 
 
 @lru_cache(maxsize=None)
@@ -86,6 +106,247 @@ def hom_basis(in_block: Irrep, out_block: Irrep, u: int, dtype=torch.float64) ->
     return torch.tensor(_hom_basis_np(in_block, out_block, u), dtype=dtype)
 
 
+# ---------------------------------------------------------------------------------------
+# Dense path: the block-circulant matrix from its first columns.
+#
+#   W[(o, j), (i, k)] = w[o, i, (j - k) mod u]        (o, j: output field / group index;
+#                                                      i, k: input field / group index)
+#
+# For a fixed output field o, row block W[o] = W.view(C_out, u, C_in * u)[o] is a gather
+# of the C_in * u entries of w[o] with a (u, C_in * u) index table that does not depend
+# on o, so W is one ``index_select`` along dim 1 of ``w.view(C_out, C_in * u)``.  The
+# gradient is  dL/dw[o, i, s] = sum_j G[o, j, i, (j - s) mod u]  (G = dL/dW viewed
+# (C_out, u, C_in, u)): again one index_select (over the flattened (j, i, k) axis of G)
+# followed by a sum over j.  Both index tables have only u * C_in * u entries.
+
+
+def _circulant_tables_impl(ci: int, u: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    j = torch.arange(u, device=device).view(u, 1, 1)
+    i = torch.arange(ci, device=device).view(1, ci, 1)
+    k = torch.arange(u, device=device).view(1, 1, u)  # input group index (forward) / shift s (backward)
+    fwd = (i * u + (j - k) % u).reshape(-1)  # [j, i, k] -> flat index of w[o, i, (j - k) mod u] in w[o]
+    bwd = (j * ci * u + i * u + (j - k) % u).reshape(-1)  # [j, i, s] -> flat index of G[o, j, i, (j - s) mod u]
+    return fwd, bwd
+
+
+_circulant_tables_cached = lru_cache(maxsize=128)(_circulant_tables_impl)
+
+
+def _circulant_tables(ci: int, u: int, device):
+    # under torch.compile the (tiny) tables are traced as ops rather than read from a cache
+    if torch.compiler.is_compiling():
+        return _circulant_tables_impl(ci, u, device)
+    return _circulant_tables_cached(ci, u, device)
+
+
+class _CirculantExpand(torch.autograd.Function):
+    """w (C_out, C_in, u) -> W (C_out*u, C_in*u) with the gather/sum backward above
+    (at dense width 1536 the scatter-add backward autograd derives for ``torch.take`` /
+    ``index_select`` measured 2.5-7x slower)."""
+
+    @staticmethod
+    def forward(ctx, w):
+        co, ci, u = w.shape
+        ctx.shape = (co, ci, u)
+        fwd, _ = _circulant_tables(ci, u, w.device)
+        return torch.index_select(w.reshape(co, ci * u), 1, fwd).view(co * u, ci * u)
+
+    @staticmethod
+    def backward(ctx, g):
+        co, ci, u = ctx.shape
+        _, bwd = _circulant_tables(ci, u, g.device)
+        return torch.index_select(g.reshape(co, u * ci * u), 1, bwd).view(co, u, ci, u).sum(1)
+
+
+def circulant_expand(w: torch.Tensor) -> torch.Tensor:
+    """Block-circulant dense matrix of ``w`` (shape ``(C_out, C_in, u)``):
+    ``W[(o, j), (i, k)] = w[o, i, (j - k) mod u]``, shape ``(C_out*u, C_in*u)``, rows and
+    columns field-major (group index fastest).  Differentiable in ``w``.
+
+    >>> circulant_expand(torch.tensor([[[1., 2., 3.]]]))
+    tensor([[1., 3., 2.],
+            [2., 1., 3.],
+            [3., 2., 1.]])
+    """
+    co, ci, u = w.shape
+    if (w.numel() * u < _CUSTOM_BACKWARD_MIN or torch.compiler.is_compiling()
+            or not (w.requires_grad and torch.is_grad_enabled())):
+        # plain op: traceable, autograd derives its (scatter-add) backward; below the
+        # threshold that is cheaper than the Python-level autograd.Function call
+        fwd, _ = _circulant_tables(ci, u, w.device)
+        return torch.index_select(w.reshape(co, ci * u), 1, fwd).view(co * u, ci * u)
+    return _CirculantExpand.apply(w)
+
+
+_CUSTOM_BACKWARD_MIN = 1 << 17  # entries of W from which the gather + sum backward pays off
+
+
+# ---------------------------------------------------------------------------------------
+# Fourier path.  With the real DFT along the group axis,
+#
+#   X_f[n, i] = sum_k x[n, i, k] e^{-2 pi i f k / u},   W_f[o, i] = sum_s w[o, i, s] e^{-2 pi i f s / u},
+#
+# the circulant map y[n, o, j] = sum_{i, k} w[o, i, (j - k) mod u] x[n, i, k] (a circular
+# convolution over the group axis) becomes  Y_f = X_f W_f^T  for each frequency f:
+# f = 0 (and f = u/2 for even u) are real C_in -> C_out matrices; for 1 <= f <= (u-1)/2,
+# with W_f = A_f + i B_f and X_f = Z_re + i Z_im,
+#   Re Y_f = Z_re A_f^T - Z_im B_f^T,   Im Y_f = Z_re B_f^T + Z_im A_f^T
+# (frequencies u - f are the complex conjugates and are not computed).  Then
+#   y[j] = 1/u (sum_{f real} Y_f cos(2 pi f j/u) + 2 sum_{f complex} (Re Y_f cos - Im Y_f sin)(2 pi f j/u)).
+#
+# All three steps are GEMMs: the forward DFT as (u, u) @ x.view(N*C_in, u)^T, which also
+# puts the coefficient axis first -- layout Z (coef, N, C_in), coefficients ordered
+# [real frequencies, then (re_f, im_f) for f = 1..h]; the mixing as batched matmuls over
+# frequencies; the inverse DFT as (N*C_out, coef) @ (coef, u) GEMMs accumulated into
+# the (N, C_out, u) output.  The bias (constant per output field) lives at f = 0 only.
+
+
+def _fourier_mats_impl(u: int, dtype, device):
+    """(D, R, IA, IB, nr, h): forward real-DFT rows D (u, u) (coefficients [real
+    frequencies 0 (and u/2), then re_f, im_f for f = 1..h]), and the inverse-DFT rows for
+    the real-frequency products R (nr, u) and for the complex ones IA / IB (2h, u)."""
+    h = (u - 1) // 2  # complex frequencies 1..h
+    real = [0] + ([u // 2] if u % 2 == 0 else [])
+    ang = 2 * math.pi * torch.arange(u, dtype=torch.float64, device=device) / u
+    rows = [torch.cos(f * ang) for f in real]
+    inv_real = [torch.cos(f * ang) / u for f in real]
+    inv_a, inv_b = [], []
+    for f in range(1, h + 1):
+        c, s = torch.cos(f * ang), torch.sin(f * ang)
+        rows += [c, -s]  # re_f, im_f rows of the forward DFT
+        inv_a += [2 * c / u, -2 * s / u]  # y += P_A[f, re] * 2cos/u + P_A[f, im] * (-2 sin/u)
+        inv_b += [-2 * s / u, -2 * c / u]  # y += P_B[f, re] * (-2 sin/u) - P_B[f, im] * 2cos/u
+    empty = ang.new_zeros(0, u)
+    mats = [torch.stack(rows), torch.stack(inv_real), torch.stack(inv_a) if h else empty,
+            torch.stack(inv_b) if h else empty]
+    return (*(m.to(dtype) for m in mats), len(real), h)
+
+
+_fourier_mats_cached = lru_cache(maxsize=64)(_fourier_mats_impl)
+
+
+def _fourier_mats(u: int, dtype, device):
+    if torch.compiler.is_compiling():
+        return _fourier_mats_impl(u, dtype, device)
+    return _fourier_mats_cached(u, dtype, device)
+
+
+def _fourier_weights(w: torch.Tensor, b: torch.Tensor | None):
+    """Frequency-domain weights of w (C_out, C_in, u): WR (nr, C_in, C_out) for the real
+    frequencies, WA / WB (h, C_in, C_out) = A_f^T / B_f^T for the complex ones, and the
+    bias as the f = 0 offset (nr, 1, C_out) (None without bias)."""
+    co, ci, u = w.shape
+    D, _, _, _, nr, h = _fourier_mats(u, w.dtype, w.device)
+    Wc = (w.reshape(co * ci, u) @ D.t()).view(co, ci, u).permute(2, 1, 0)  # (coef, C_in, C_out)
+    WR = Wc[:nr].contiguous()
+    WA, WB = Wc[nr::2][:h].contiguous(), Wc[nr + 1::2].contiguous()
+    off = None
+    if b is not None:
+        off = (b * u).view(1, 1, co)
+        if nr == 2:
+            off = torch.cat([off, torch.zeros_like(off)])
+    return WR, WA, WB, off
+
+
+def _fourier_apply(x: torch.Tensor, WR, WA, WB, off, u: int) -> torch.Tensor:
+    ci, co = WR.shape[1], WR.shape[2]
+    D, R, IA, IB, nr, h = _fourier_mats(u, WR.dtype, WR.device)
+    lead = x.shape[:-1]
+    x2 = x.reshape(-1, u)  # (N*C_in, u)
+    N = x2.shape[0] // ci
+    Z = (D @ x2.t()).view(u, N, ci)  # (coef, N, C_in)
+    PR = torch.bmm(Z[:nr], WR) if off is None else torch.baddbmm(off, Z[:nr], WR)  # (nr, N, C_out)
+    y = PR.view(nr, N * co).t() @ R  # (N*C_out, u)
+    if h:
+        Zc = Z[nr:].view(h, 2 * N, ci)  # rows [re_f; im_f] of each complex frequency
+        PA = torch.bmm(Zc, WA).view(2 * h, N * co)  # [Z_re A^T; Z_im A^T]
+        PB = torch.bmm(Zc, WB).view(2 * h, N * co)  # [Z_re B^T; Z_im B^T]
+        y = torch.addmm(torch.addmm(y, PA.t(), IA), PB.t(), IB)
+    return y.view(*lead, co * u)
+
+
+def fourier_regular_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
+    """The block-circulant layer ``y = W x + b`` computed in the irrep (real-DFT) basis.
+
+    ``x``: ``(..., C_in*u)`` (fields ``(C_in, u)``, group index fastest); ``w``:
+    ``(C_out, C_in, u)`` with ``W[(o, j), (i, k)] = w[o, i, (j - k) mod u]``; ``b``:
+    ``(C_out,)``, added to every group index of its field.  Returns ``(..., C_out*u)``,
+    equal to ``F.linear(x, circulant_expand(w), b.repeat_interleave(u))`` to float
+    round-off.  The DFT of each circulant block ``w[o, i, :]`` diagonalises it, so the
+    fields are mixed frequency by frequency (real ``C_out x C_in`` matrices at f = 0 and
+    u/2, complex ones -- 4 real GEMMs of that size -- at each 1 <= f < u/2): about
+    ``2u`` instead of ``u^2`` multiply-adds per field pair, plus three thin GEMMs for
+    the transforms (O(u) per entry of x and y).
+
+    >>> w, x = torch.randn(3, 2, 8), torch.randn(5, 16)
+    >>> y = fourier_regular_linear(x, w)
+    >>> bool(torch.allclose(y, x @ circulant_expand(w).T, atol=1e-5))
+    True
+    """
+    co, ci, u = w.shape
+    if x.shape[-1] != ci * u:
+        raise ValueError(f"fourier_regular_linear expected input with last axis {ci * u} ({ci} fields x u={u}), "
+                         f"got {tuple(x.shape)}")
+    return _fourier_apply(x, *_fourier_weights(w, b), u)
+
+
+def _num_fixed(rep: Rep) -> int:
+    """dim of the fixed subspace: one per trivial coordinate, per regular field, and
+    2 per R_w block with w = 0 mod u (rho_w, w >= 1, and other R_w fix nothing)."""
+    n = 0
+    for m, b in rep.terms:
+        if b.kind == "reg" or (b.kind == "irrep" and b.w == 0):
+            n += m
+        elif b.kind == "rot" and b.w % rep.u == 0:
+            n += 2 * m
+    return n
+
+
+def fixed_subspace_basis(rep: Rep) -> torch.Tensor:
+    """Basis of {v : rho(g) v = v for all g} as rows with max entry 1, shape ``(k, dim)``
+    float64: e_i per trivial coordinate (and per coordinate of an R_w with w = 0 mod u),
+    the all-ones vector on each regular field, in coordinate order.  The same rows as
+    ``rep.invariant_basis()`` rescaled to max entry 1, built block by block (no
+    ``dim x dim`` matrices, so it is instant for wide reps).
+
+    >>> fixed_subspace_basis(Rep("1x0 + 1x1 + 1xreg", 4))
+    tensor([[1., 0., 0., 0., 0., 0., 0.],
+            [0., 0., 0., 1., 1., 1., 1.]], dtype=torch.float64)
+    """
+    out = torch.zeros(_num_fixed(rep), rep.dim, dtype=torch.float64)
+    r = 0
+    for (m, b), sl in zip(rep.terms, rep.slices()):
+        d = b.dim(rep.u)
+        if b.kind == "reg":
+            for c in range(m):
+                out[r, sl.start + c * d: sl.start + (c + 1) * d] = 1.0
+                r += 1
+        elif (b.kind == "irrep" and b.w == 0) or (b.kind == "rot" and b.w % rep.u == 0):
+            for c in range(m * d):
+                out[r, sl.start + c] = 1.0
+                r += 1
+    return out
+
+
+def auto_path(in_fields: int, out_fields: int, u: int) -> str:
+    """The execution path ``path="auto"`` picks for a regular -> regular layer.
+
+    ``"fourier"`` when the narrower dense width ``min(in_fields, out_fields) * u`` is at
+    least 512 for u >= 8, or at least 1024 for 4 <= u < 8; else ``"dense"``.  Measured
+    with ``bench/bench_layers.py`` (CPU, rows 64 and 2048, training and inference): there
+    the Fourier path was 0.3-0.9x the time of the dense-expanded one; below those widths,
+    and for u <= 3, the transforms and the small per-frequency GEMMs cost more than the
+    saved multiply-adds.  Independent of the number of rows, so a layer always runs the
+    same arithmetic.
+
+    >>> auto_path(16, 16, 8), auto_path(64, 64, 8), auto_path(128, 128, 4), auto_path(256, 256, 4)
+    ('dense', 'fourier', 'dense', 'fourier')
+    """
+    if u < 4:
+        return "dense"
+    return "fourier" if min(in_fields, out_fields) * u >= (512 if u >= 8 else 1024) else "dense"
+
+
 class EquivariantLinear(nn.Module):
     """Equivariant linear layer ``y = W x + b`` from ``in_rep`` to ``out_rep``.
 
@@ -101,16 +362,24 @@ class EquivariantLinear(nn.Module):
       pair (output term j, input term i) with a non-zero Hom space, and ``bias`` of
       shape ``(k,)`` with k the dimension of rho_out's fixed subspace.
 
-    The dense weight is assembled on every call (a gather for the circulant case),
-    so it always reflects the parameters; :meth:`to_linear` exports a plain
+    Under autograd the weights are assembled from the parameters on every call (one
+    ``index_select`` for the circulant case, or the frequency-domain weights on the
+    Fourier path), so they always reflect the parameters; in inference (no grad) they
+    are memoised, see :meth:`_weights`.  :meth:`to_linear` exports a plain
     ``nn.Linear`` computing exactly the same function.
 
     Args:
         in_rep, out_rep: representations of the same C_u.
         bias: add an equivariant bias (ignored when rho_out has no fixed vectors).
+        path: how a pure regular -> regular layer is executed (same function, same
+            parameters): ``"dense"`` (block-circulant matrix + ``F.linear``),
+            ``"fourier"`` (irrep basis, :func:`fourier_regular_linear`) or ``"auto"``
+            (:func:`auto_path`; ``"dense"`` under autocast and ``torch.compile``).  A
+            plain attribute, may be changed later; other layers accept only ``"auto"``
+            and ``"dense"``.
     """
 
-    def __init__(self, in_rep: Rep, out_rep: Rep, bias: bool = True):
+    def __init__(self, in_rep: Rep, out_rep: Rep, bias: bool = True, path: str = "auto"):
         super().__init__()
         if not isinstance(in_rep, Rep) or not isinstance(out_rep, Rep):
             raise ValueError(f"in_rep and out_rep must be cyclic.Rep, got {type(in_rep).__name__} and {type(out_rep).__name__}")
@@ -122,17 +391,15 @@ class EquivariantLinear(nn.Module):
         self.in_features, self.out_features = in_rep.dim, out_rep.dim
         fan_in = max(in_rep.dim, 1)
         self.circulant = in_rep.is_regular and out_rep.is_regular
+        if path not in PATHS or (path == "fourier" and not self.circulant):
+            allowed = PATHS if self.circulant else ("auto", "dense")
+            raise ValueError(f"path must be one of {allowed} for {in_rep} -> {out_rep}, got {path!r}")
+        self.path = path
         if self.circulant:
             ci, co, u = in_rep.num_regular_fields, out_rep.num_regular_fields, self.u
             bound = 1.0 / math.sqrt(fan_in)
+            # dense[(o, j), (i, k)] = weight[o, i, (j - k) mod u]  (circulant_expand)
             self.weight = nn.Parameter(torch.empty(co, ci, u).uniform_(-bound, bound))
-            # dense[(o, j), (i, k)] = weight[o, i, (j - k) mod u]  ->  one flat gather.
-            o = torch.arange(co).view(co, 1, 1, 1)
-            j = torch.arange(u).view(1, u, 1, 1)
-            i = torch.arange(ci).view(1, 1, ci, 1)
-            k = torch.arange(u).view(1, 1, 1, u)
-            flat = (o * ci + i) * u + (j - k) % u
-            self.register_buffer("_index", flat.reshape(co * u, ci * u), persistent=False)
             self._pairs = {}
         else:
             self._pairs = {}  # "j_i" -> (d_out, d_in) of the block pair with a non-zero Hom space
@@ -150,27 +417,28 @@ class EquivariantLinear(nn.Module):
                     self.register_parameter(name, nn.Parameter(torch.empty(mo, mi, nb).uniform_(-bound, bound)))
                     self.register_buffer(f"_basis_{jj}_{ii}", basis, persistent=False)
                     self._pairs[f"{jj}_{ii}"] = (do, di)
-        inv = out_rep.invariant_basis()  # (k, dim_out), orthonormal rows
-        if inv.shape[0] > 0:  # rescale so each bias parameter is the value it adds (max entry 1)
-            inv = inv / inv.abs().amax(dim=1, keepdim=True)
-        inv = inv.float()
-        if bias and inv.shape[0] > 0:
-            self.bias = nn.Parameter(torch.zeros(inv.shape[0]))
-            self.register_buffer("_bias_basis", inv, persistent=False)
+        # The fixed subspace of rho_out, one row per bias parameter (max entry 1, so each
+        # parameter is the value it adds) -- built block by block, see fixed_subspace_basis.
+        k = _num_fixed(out_rep)
+        if bias and k > 0:
+            self.bias = nn.Parameter(torch.zeros(k))
         else:
             self.register_parameter("bias", None)
-            self._bias_basis = None
-        if self.circulant and self.bias is not None:
-            # for pure regular outputs the fixed subspace is one constant per field,
-            # in field order; use a repeat instead of a matmul (same function).
-            self._bias_repeat = True
+        # for pure regular outputs the fixed subspace is one constant per field, in field
+        # order: a repeat instead of a matmul (same function), and no basis buffer.
+        self._bias_repeat = self.circulant and self.bias is not None
+        if self.bias is not None and not self._bias_repeat:
+            self.register_buffer("_bias_basis", fixed_subspace_basis(out_rep).float(), persistent=False)
         else:
-            self._bias_repeat = False
+            self._bias_basis = None
+        # path="auto" decision for this layer's shape (see auto_path)
+        self._auto_fourier = self.circulant and auto_path(
+            in_rep.num_regular_fields, out_rep.num_regular_fields, self.u) == "fourier"
 
     def dense_weight(self) -> torch.Tensor:
         """The full ``(out_dim, in_dim)`` matrix W (differentiable in the parameters)."""
         if self.circulant:
-            return torch.take(self.weight, self._index)
+            return circulant_expand(self.weight)
         rows = []
         for jj, ((mo, bo), so) in enumerate(zip(self.out_rep.terms, self.out_rep.slices())):
             row = []
@@ -178,8 +446,11 @@ class EquivariantLinear(nn.Module):
                 key = f"{jj}_{ii}"
                 if key in self._pairs:
                     p = getattr(self, f"weight_{key}")
-                    B = getattr(self, f"_basis_{key}").to(p.dtype)
                     do, di = self._pairs[key]
+                    if bo.kind == "reg" and bi.kind == "reg":  # the circulant basis: one gather
+                        row.append(circulant_expand(p))
+                        continue
+                    B = getattr(self, f"_basis_{key}").to(p.dtype)
                     row.append(torch.einsum("oib,bxy->oxiy", p, B).reshape(mo * do, mi * di))
                 else:
                     row.append(self._new_zeros(so.stop - so.start, si.stop - si.start))
@@ -209,24 +480,35 @@ class EquivariantLinear(nn.Module):
                 f"EquivariantLinear expected input with last axis {self.in_features} ({self.in_rep} of C_{self.u}), "
                 f"got shape {tuple(x.shape)}"
             )
+        if self.path != "dense" and self._use_fourier(x):
+            return _fourier_apply(x, *self._weights("fourier"), self.u)
         return F.linear(x, *self._weights())
 
-    def _weights(self):
-        """(W, b) for the forward pass.  Under autograd they are rebuilt every call; in
-        inference (no grad) they are memoised in a plain attribute -- not a buffer, so
-        the state_dict is unchanged -- keyed on the parameters' in-place version
-        counters, so an optimizer step or ``load_state_dict`` invalidates it."""
-        params = list(self.parameters())
-        if torch.is_grad_enabled() and any(p.requires_grad for p in params) or torch.compiler.is_compiling():
-            self._cache = None
-            return self.dense_weight(), self.dense_bias()
-        key = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in params)
-        cache = getattr(self, "_cache", None)
-        if cache is None or cache[0] != key:
-            with torch.no_grad():
-                cache = (key, self.dense_weight(), self.dense_bias())
-            self._cache = cache
-        return cache[1], cache[2]
+    def _use_fourier(self, x: torch.Tensor) -> bool:
+        """Whether this call runs on the Fourier path (``path`` is not ``"dense"``)."""
+        if self.path == "fourier":
+            return True
+        # "auto": only where measured faster, and never under autocast (the dense GEMM
+        # runs in bf16 there) or torch.compile / torch.export (traced graphs keep the
+        # plain F.linear form)
+        return (self._auto_fourier and not torch.compiler.is_compiling()
+                and not torch.is_autocast_enabled(x.device.type))
+
+    def _weights(self, path: str = "dense"):
+        """The weights for the forward pass: ``(W, b)`` (dense) or the frequency-domain
+        ``(WR, WA, WB, bias offset)`` (fourier, see :func:`_fourier_weights`).  Under
+        autograd they are rebuilt every call; in inference (no grad) they are memoised
+        in a plain attribute -- not a buffer, so the state_dict is unchanged -- keyed on
+        the parameters' storage, dtype, device and in-place version counters, so an
+        optimizer step, ``load_state_dict`` or ``.to()`` invalidates it."""
+        return _memoised(self, path, self._parameters.values(),
+                         self._dense_weights if path == "dense" else self._fourier_weights)
+
+    def _dense_weights(self):
+        return self.dense_weight(), self.dense_bias()
+
+    def _fourier_weights(self):
+        return _fourier_weights(self.weight, self.bias)
 
     def num_free_parameters(self) -> int:
         """Number of trainable scalars (= dim Hom_G(in, out) + dim of the bias space)."""
@@ -251,7 +533,40 @@ class EquivariantLinear(nn.Module):
         return f"{self.in_rep} -> {self.out_rep} (C_{self.u}), free parameters={self.num_free_parameters()}"
 
 
-def RegularLinear(in_fields: int, out_fields: int, u: int, bias: bool = True) -> EquivariantLinear:
+def _memoised(owner: nn.Module, tag, params, build):
+    """``build()``, memoised on ``owner`` while no parameter needs a gradient (see
+    :meth:`EquivariantLinear._weights`).  One slot per ``tag`` (e.g. the dense and the
+    Fourier weights, so alternating paths -- autocast on and off -- do not rebuild),
+    keyed on each parameter's (version counter, storage pointer, dtype, device);
+    ``params`` may contain None (skipped).  Under autograd the memo is dropped.  Kept to
+    a few attribute reads: it runs on every inference call."""
+    if torch.is_grad_enabled() and any(p is not None and p.requires_grad for p in params) \
+            or torch.compiler.is_compiling():
+        owner.__dict__["_cache"] = None
+        return build()
+    key = []
+    for p in params:
+        if p is not None:
+            key += (p._version, p.data_ptr(), p.dtype, p.device)
+    cache = owner.__dict__.get("_cache")
+    if cache is None:
+        cache = owner.__dict__["_cache"] = {}
+    hit = cache.get(tag)
+    if hit is None or hit[0] != key:
+        with torch.no_grad(), torch.autocast(_device_type(params), enabled=False):
+            hit = cache[tag] = (key, build())  # full precision: autocast casts at the use site
+    return hit[1]
+
+
+def _device_type(params) -> str:
+    for p in params:
+        if p is not None:
+            return p.device.type
+    return "cpu"
+
+
+def RegularLinear(in_fields: int, out_fields: int, u: int, bias: bool = True, path: str = "auto") -> EquivariantLinear:
     """Shorthand for ``EquivariantLinear(Rep(f"{in_fields}xreg", u), Rep(f"{out_fields}xreg", u))``:
-    the block-circulant regular -> regular layer, input ``(..., in_fields*u)``."""
-    return EquivariantLinear(Rep.regular(u, in_fields), Rep.regular(u, out_fields), bias=bias)
+    the block-circulant regular -> regular layer, input ``(..., in_fields*u)``; ``path``
+    as in :class:`EquivariantLinear` (``"dense"``, ``"fourier"`` or ``"auto"``)."""
+    return EquivariantLinear(Rep.regular(u, in_fields), Rep.regular(u, out_fields), bias=bias, path=path)

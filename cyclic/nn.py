@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .group import check_order
-from .linear import EquivariantLinear, RegularLinear
+from .linear import EquivariantLinear, RegularLinear, _fourier_apply, _fourier_weights, _memoised, circulant_expand
 from .reps import Rep
 
 __all__ = [
@@ -72,6 +72,7 @@ class RegularLayerNorm(nn.Module):
     def __init__(self, fields: int, u: int, eps: float = 1e-5, affine: bool = True):
         super().__init__()
         self.fields, self.u, self.eps = fields, check_order(u), eps
+        self._shape = (fields * self.u,)
         if affine:
             self.weight = nn.Parameter(torch.ones(fields))
             self.bias = nn.Parameter(torch.zeros(fields))
@@ -80,12 +81,25 @@ class RegularLayerNorm(nn.Module):
             self.register_parameter("bias", None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        _check_fields(x, self.fields, self.u, "RegularLayerNorm")
-        y = F.layer_norm(x, (x.shape[-1],), eps=self.eps)
-        if self.weight is not None:
-            y = to_fields(y, self.u) * self.weight[:, None] + self.bias[:, None]
-            y = from_fields(y)
-        return y
+        if not (isinstance(x, torch.Tensor) and x.shape[-1:] == self._shape):
+            _check_fields(x, self.fields, self.u, "RegularLayerNorm")
+        params = self._parameters  # {"weight", "bias"}: read directly, this runs on every call
+        w, b = params["weight"], params["bias"]
+        if w is None:
+            return F.layer_norm(x, self._shape, eps=self.eps)
+        # per-field affine = per-entry affine with each field's value repeated u times,
+        # so the fused kernel does normalisation and affine in one pass
+        if torch.is_grad_enabled() and (w.requires_grad or b.requires_grad):
+            # training: normalise over (fields, u) with the affine parameters expanded as
+            # views (no copy; their gradient is the sum over the group axis)
+            C, u = self.fields, self.u
+            y = F.layer_norm(x.unflatten(-1, (C, u)), (C, u), w[:, None].expand(C, u), b[:, None].expand(C, u), self.eps)
+            return y.flatten(-2)
+        w, b = _memoised(self, "affine", params.values(), self._affine)
+        return F.layer_norm(x, self._shape, w, b, self.eps)
+
+    def _affine(self):
+        return self.weight.repeat_interleave(self.u), self.bias.repeat_interleave(self.u)
 
 
 class RegularAdaLayerNorm(nn.Module):
@@ -109,8 +123,8 @@ class RegularAdaLayerNorm(nn.Module):
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         scale, shift = self.proj(F.silu(cond)).chunk(2, dim=-1)  # (B, fields) each
         y = to_fields(self.norm(x), self.u)  # (B, L, fields, u)
-        y = y * (1 + scale[:, None, :, None]) + shift[:, None, :, None]
-        return from_fields(y)
+        # y * (1 + scale) + shift in one fused op
+        return from_fields(torch.addcmul(shift[:, None, :, None], y, 1 + scale[:, None, :, None]))
 
 
 class PointwiseNonlinearity(nn.Module):
@@ -129,11 +143,11 @@ class RegularMLP(nn.Module):
     """Two-layer block-circulant MLP on regular fields: ``(..., in_fields*u)`` ->
     ``(..., out_fields*u)`` through ``hidden_fields`` and a pointwise nonlinearity."""
 
-    def __init__(self, in_fields: int, hidden_fields: int, out_fields: int, u: int, fn=F.gelu):
+    def __init__(self, in_fields: int, hidden_fields: int, out_fields: int, u: int, fn=F.gelu, path: str = "auto"):
         super().__init__()
-        self.fc1 = RegularLinear(in_fields, hidden_fields, u)
+        self.fc1 = RegularLinear(in_fields, hidden_fields, u, path=path)
         self.act = PointwiseNonlinearity(fn)
-        self.fc2 = RegularLinear(hidden_fields, out_fields, u)
+        self.fc2 = RegularLinear(hidden_fields, out_fields, u, path=path)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc2(self.act(self.fc1(x)))
@@ -159,27 +173,52 @@ class RegularMultiheadAttention(nn.Module):
     invariant; the output then transforms like V: equivariant.  ``attn_mask`` is
     passed to ``scaled_dot_product_attention`` (bool, True = attend, shape
     broadcastable to ``(B, heads, L, S)``).
+
+    In self-attention (no ``context``, or ``context is x``) Q, K and V are computed by
+    one fused block-circulant layer whose weight is the concatenation of the three
+    (``cat([q.weight, k.weight, v.weight])`` along the output fields; same function,
+    same parameters and ``state_dict``), executed on the path of ``self.q`` (``path``:
+    see :class:`cyclic.EquivariantLinear`).
     """
 
-    def __init__(self, fields: int, heads: int, u: int, kv_fields: int | None = None, dropout: float = 0.0):
+    def __init__(self, fields: int, heads: int, u: int, kv_fields: int | None = None, dropout: float = 0.0,
+                 path: str = "auto"):
         super().__init__()
         kv_fields = fields if kv_fields is None else kv_fields
         if fields % heads:
             raise ValueError(f"heads must split on field boundaries: {fields} fields is not divisible by {heads} heads")
         self.fields, self.kv_fields, self.heads, self.u, self.dropout = fields, kv_fields, heads, check_order(u), dropout
-        self.q = RegularLinear(fields, fields, u)
-        self.k = RegularLinear(kv_fields, fields, u)
-        self.v = RegularLinear(kv_fields, fields, u)
-        self.out = RegularLinear(fields, fields, u)
+        self.q = RegularLinear(fields, fields, u, path=path)
+        self.k = RegularLinear(kv_fields, fields, u, path=path)
+        self.v = RegularLinear(kv_fields, fields, u, path=path)
+        self.out = RegularLinear(fields, fields, u, path=path)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None, attn_mask=None) -> torch.Tensor:
+        self_attn = context is None or context is x
         context = x if context is None else context
         _check_fields(x, self.fields, self.u, "RegularMultiheadAttention query")
         _check_fields(context, self.kv_fields, self.u, "RegularMultiheadAttention context")
-        q, k, v = (_split_heads(t, self.heads) for t in (self.q(x), self.k(context), self.v(context)))
+        if self_attn and self.kv_fields == self.fields and all(m.bias is not None for m in (self.q, self.k, self.v)):
+            q, k, v = self._qkv(x).chunk(3, dim=-1)
+        else:
+            q, k, v = self.q(x), self.k(context), self.v(context)
+        q, k, v = (_split_heads(t, self.heads) for t in (q, k, v))
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
                                            dropout_p=self.dropout if self.training else 0.0)
         return self.out(_merge_heads(y))
+
+    def _qkv(self, x: torch.Tensor) -> torch.Tensor:
+        """Fused Q/K/V projection of ``x`` ``(..., fields*u)`` -> ``(..., 3*fields*u)``."""
+        lins = (self.q, self.k, self.v)
+        params = [p for m in lins for p in (m.weight, m.bias)]
+        cat = lambda: (torch.cat([m.weight for m in lins]), torch.cat([m.bias for m in lins]))  # noqa: E731
+        if self.q.path != "dense" and self.q._use_fourier(x):
+            return _fourier_apply(x, *_memoised(self, "fourier", params, lambda: _fourier_weights(*cat())), self.u)
+
+        def dense():
+            w, b = cat()
+            return circulant_expand(w), b.repeat_interleave(self.u)
+        return F.linear(x, *_memoised(self, "dense", params, dense))
 
 
 class InvariantQKAttention(nn.Module):

@@ -119,10 +119,15 @@ def main(argv=None):
                    help="degrees: sample object positions in this angular sector (narrow training)")
     p.add_argument("--yaw-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="degrees: sample object yaws in this range")
+    p.add_argument("--start-radius", type=float, default=None,
+                   help="metres: the gripper starts above a random point of this disk (default sim.env.START_RADIUS)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     a = p.parse_args(argv)
+    kw = narrow_kwargs(a.sector, a.yaw_range)
+    if a.start_radius is not None:
+        kw["start_radius"] = a.start_radius
     s = collect(a.task, a.episodes, a.out, a.control, a.image_size, a.workers, a.seed_start,
-                a.episodes_per_shard, progress=True, env_kwargs=narrow_kwargs(a.sector, a.yaw_range))
+                a.episodes_per_shard, progress=True, env_kwargs=kw)
     if a.json:
         print(json.dumps(s))
     else:
