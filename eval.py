@@ -49,7 +49,7 @@ def load_policy(run: str | Path, device="cpu"):
                           flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
                           # runs from before these options were built without them
                           context_pos=pc.get("context_pos", False), keypoints=pc.get("keypoints", 0),
-                          focus_aux=pc.get("focus_aux", False))
+                          focus_aux=pc.get("focus_aux", False), focus_relative=pc.get("focus_relative", False))
     policy.load_state_dict(load_file(str(weights)))
     policy.to(device).eval()
     policy.run_config = cfg

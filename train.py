@@ -69,6 +69,7 @@ class Config:
     keypoints: int = 8                # spatial-softmax keypoint channels (0 = none; see models.perceptor)
     focus_aux: bool = True            # auxiliary loss: keypoints -> xy of the named object and destination
     focus_weight: float = 1.0         # weight of that loss (models.policy.Policy.forward)
+    focus_relative: bool = True       # the action head also gets those two points minus the gripper xy
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
                                       # x > 0 (sector -90..90 deg) with yaws in -20..20 deg
@@ -373,7 +374,8 @@ def main(argv=None):
     policy = build_policy(cfg.variant, group_order=cfg.group_order, control=cfg.control, backbone=backbone,
                           horizon=cfg.horizon, fields=cfg.fields, depth=cfg.depth, heads=cfg.heads,
                           flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps, keypoints=cfg.keypoints,
-                          focus_aux=cfg.focus_aux and cfg.keypoints > 0)
+                          focus_aux=cfg.focus_aux and cfg.keypoints > 0,
+                          focus_relative=cfg.focus_relative and cfg.focus_aux and cfg.keypoints > 0)
     policy.fit_normalizer(dataset.state, dataset.actions)
     feats = feature_cache(cfg, policy, dataset, dirs)
     policy.to(device)

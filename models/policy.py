@@ -82,6 +82,7 @@ class PolicyConfig:
     context_pos: bool = True  # add a (equivariant, for EquiVLA) position embedding to the visual context tokens
     keypoints: int = 8        # spatial-softmax keypoint channels fed to the state token (0 = none)
     focus_aux: bool = False   # auxiliary head: keypoints -> xy of the object to move and of its destination
+    focus_relative: bool = False  # feed the focus head's prediction minus the gripper xy to the action head
 
 
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
@@ -144,21 +145,29 @@ class Policy(nn.Module):
         # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
         # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
         # as their tokens are)
+        if c.focus_relative and not c.focus_aux:
+            raise ValueError("focus_relative needs focus_aux (it feeds the focus head's prediction)")
+        if c.focus_aux and not K:
+            raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints)")
+        self.keypoint_rep = Rep((f"{2 * K}xreg" if c.variant == "equivla" else f"{K}xR1"), self.u) if K else None
+        # what the action head's state token receives: the keypoints, and with focus_relative the
+        # two predicted focus points relative to the gripper (2 more rho_1 vectors)
+        head_extra = (str(self.keypoint_rep) + (" + 2xR1" if c.focus_relative else "")) if K else None
         if c.variant == "equivla":
             self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None)
             self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n) if K else None
             self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
                                    context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim,
-                                   extra_rep=f"{2 * K}xreg" if K else None, **common)
+                                   extra_rep=head_extra, **common)
         else:
             self.psi = ResidualMLP(D, Dc)
             self.keypoint_head = SpatialKeypoints(Dc, K, n) if K else None
             if c.variant == "equiactor":
                 self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
-                                       context="invariant", ctx_dim=Dc, extra_rep=f"{K}xR1" if K else None, **common)
+                                       context="invariant", ctx_dim=Dc, extra_rep=head_extra, **common)
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
-                                         ctx_dim=Dc, extra_dim=2 * K, **common)
+                                         ctx_dim=Dc, extra_dim=(2 * K + 4 * c.focus_relative) if K else 0, **common)
         if c.context_pos:
             # position of each top-image context token (patch_position_features): equivariant
             # (rep POSITION_REP -> regular fields) for EquiVLA, a plain linear map otherwise.
@@ -173,12 +182,10 @@ class Policy(nn.Module):
         # (extra rep -> 2xR1) for the equivariant heads; a plain linear map for the baseline.
         self.focus_head = None
         if c.focus_aux:
-            if not K:
-                raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints)")
             if c.variant == "baseline":
                 self.focus_head = nn.Linear(2 * K, 4)
             else:
-                self.focus_head = EquivariantLinear(self.actor.extra_rep, Rep("2xR1", self.u))
+                self.focus_head = EquivariantLinear(self.keypoint_rep, Rep("2xR1", self.u))
         self.register_buffer("_top_mask", circular_mask(backbone.image_size), persistent=False)
         self._queue = deque()
 
@@ -275,6 +282,17 @@ class Policy(nn.Module):
             raise ValueError(f"state batch {s.shape[0]} != {B}")
         return s.to(self._top_mask.device)
 
+    def head_extra(self, keypoints, state_raw):
+        """The action head's extra features: ``keypoints`` ``(B, keypoint_rep.dim)``, and with
+        ``focus_relative`` also ``focus_head(keypoints) - gripper xy`` (object and destination
+        relative to the gripper, in ``FOCUS_SCALE`` m: two rho_1 vectors, so equivariant when
+        the keypoints are).  ``state_raw`` ``(B, state_dim)`` in raw units (xy first)."""
+        if keypoints is None or not self.config.focus_relative:
+            return keypoints
+        B = keypoints.shape[0]
+        rel = self.focus_head(keypoints).reshape(B, 2, 2) - state_raw[:, None, :2] / FOCUS_SCALE
+        return torch.cat([keypoints, rel.reshape(B, 4)], dim=-1)
+
     def _check_fitted(self):
         if not bool(self.action_norm.fitted) or not bool(self.state_norm.fitted):
             raise ValueError("normaliser not fitted: call policy.fit_normalizer(states, actions) first")
@@ -302,19 +320,20 @@ class Policy(nn.Module):
             raise ValueError(f"actions must be (B, {self.config.horizon}, {self.action_dim}) for rep {self.action_rep}, "
                              f"got {tuple(a.shape)}")
         B = a.shape[0]
-        s = self.state_norm.normalize(self._state(batch["state"], B))
+        s_raw = self._state(batch["state"], B)
+        s = self.state_norm.normalize(s_raw)
         feats = self._features_from(batch, B)
-        ctx, cmask, inv, imask, extra = self.context(feats, batch["instruction"], B)
+        ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
+        extra = self.head_extra(kp, s_raw)
         an = self.action_norm.normalize(a)
+        aux = None
+        if self.focus_head is not None and batch.get("focus_xy") is not None:
+            # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres
+            tgt = _tensor(batch["focus_xy"], "focus_xy").to(an.device).reshape(B, 4) / FOCUS_SCALE
+            aux = ((self.focus_head(kp) - tgt) ** 2).mean()
         if n > 1:  # sample j of observation b sits at row b * n + j
             rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
             ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))
-        aux = None
-        if self.focus_head is not None and batch.get("focus_xy") is not None:
-            # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres; extra is
-            # taken before the noise-sample repetition (one prediction per observation)
-            tgt = _tensor(batch["focus_xy"], "focus_xy").to(an.device).reshape(B, 4) / FOCUS_SCALE
-            aux = ((self.focus_head(extra[::n] if n > 1 else extra) - tgt) ** 2).mean()
         eps = torch.randn_like(an)
         k = self.sample_flow_time(B * n, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
@@ -341,7 +360,8 @@ class Policy(nn.Module):
         s = self._state(obs["state"])
         B = s.shape[0]
         feats = features if features is not None else self._features_from(obs, B)
-        ctx, cmask, inv, imask, extra = self.context(feats, obs["instruction"], B)
+        ctx, cmask, inv, imask, kp = self.context(feats, obs["instruction"], B)
+        extra = self.head_extra(kp, s)
         ctx, cmask = self.actor.prepare_context(ctx, cmask, inv, imask)
         sn = self.state_norm.normalize(s)
         H, A = self.config.horizon, self.action_dim

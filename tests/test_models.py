@@ -155,6 +155,15 @@ def test_equivla_c4_exact_end_to_end():
     assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
 
 
+def test_equivla_c4_exact_with_relative_focus_features():
+    """The goal-relative features (focus head on the keypoints, minus the gripper xy) keep
+    EquiVLA C_4 exactly equivariant end to end."""
+    p = _policy("equivla", 4, keypoints=2, focus_aux=True, focus_relative=True)
+    assert p.actor.extra_rep.dim == 2 * 2 * 4 + 4
+    r = epsilon_eq(p, _obs())
+    assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
+
+
 def test_equivla_c4_exact_absolute_control():
     p = _policy("equivla", 4, control="absolute")
     r = epsilon_eq(p, _obs())

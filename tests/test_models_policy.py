@@ -138,7 +138,7 @@ def test_noise_samples_and_focus_aux(variant):
     EquiVLA C_4 the focus prediction is exactly equivariant (keypoints are exact for u | 4)."""
     from cyclic import Rep, rotate_image
 
-    p = _policy(variant, keypoints=2, focus_aux=True).train()
+    p = _policy(variant, keypoints=2, focus_aux=True, focus_relative=True).train()
     b = dict(_batch(), focus_xy=torch.randn(3, 2, 2) * 0.1)
     opt = torch.optim.AdamW([q for q in p.parameters() if q.requires_grad], lr=3e-3)
     aux = []
@@ -152,6 +152,9 @@ def test_noise_samples_and_focus_aux(variant):
         p(b, noise_samples=0)
     with pytest.raises(ValueError, match="keypoints"):
         _policy(variant, keypoints=0, focus_aux=True)
+    with pytest.raises(ValueError, match="focus_aux"):
+        _policy(variant, keypoints=2, focus_relative=True)
+    assert p.predict_action_chunk(b).shape == (3, 4, 5)
     if variant == "equivla":
         p.eval()
         top = b["top"].permute(0, 3, 1, 2).float() / 255
