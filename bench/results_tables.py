@@ -1,6 +1,6 @@
 """Print RESULTS.md's tables (markdown) from the JSON files ``bench/reproduce.sh`` writes.
 
-    python3 bench/results_tables.py [--dir docs/results]
+    python3 bench/results_tables.py [--dir docs/results] [--runs runs]
 
 Nothing here is typed in by hand: every cell comes from an ``eval.py ... --json`` output
 (success counts with Wilson 95% intervals, success per rotation angle, epsilon_eq), and the
@@ -32,10 +32,13 @@ def success_of(d, run):
     return r["successes"], r["episodes"]
 
 
+RUNS = Path("runs")
+
+
 def train_time(run):
     """Training-loop seconds from metrics.jsonl; a killed-and-resumed run restarts its clock,
     so the segments are summed (marked with the number of segments)."""
-    m = Path("runs") / run / "metrics.jsonl"
+    m = RUNS / run / "metrics.jsonl"
     if not m.exists():
         return "-"
     rows = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
@@ -81,7 +84,10 @@ def angle_table(d, kind, title):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dir", default="docs/results")
-    d = Path(ap.parse_args().dir)
+    ap.add_argument("--runs", default="runs", help="where the runs' metrics.jsonl live (runs/v1 for the first configuration)")
+    a = ap.parse_args()
+    global RUNS
+    d, RUNS = Path(a.dir), Path(a.runs)
 
     print("### 1. Success on `place` (50 evaluation episodes per seed; Wilson 95% CI)\n")
     print("| method | seed 0 | seed 1 | pooled | training loop wall time (s0, s1) |\n|---|---|---|---|---|")
