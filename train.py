@@ -70,6 +70,7 @@ class Config:
     focus_aux: bool = True            # auxiliary loss: keypoints -> xy of the named object and destination
     focus_weight: float = 1.0         # weight of that loss (models.policy.Policy.forward)
     focus_relative: bool = True       # the action head also gets those two points minus the gripper xy
+    focus_near: float = 0.05          # metres: down-weight focus points the gripper is at (0 = off)
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
                                       # x > 0 (sector -90..90 deg) with yaws in -20..20 deg
@@ -412,7 +413,8 @@ def main(argv=None):
             gr["lr"] = lr_at(step)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight)
+            loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight,
+                               focus_near=cfg.focus_near)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)

@@ -12,6 +12,10 @@ first action (1 = perfect direction, 0 = uninformative).
 compares the summed xy motion of the first 8 actions: at T = 0 the gripper sits at its fixed
 start pose, so the direction to the object can only come from the image (later, the state
 already points towards the object -- the "copycat" shortcut).
+
+For runs with the auxiliary focus head (``train.py --focus-aux``) it also reports the median
+error of the head's object/destination prediction, the gripper-object distance, and the
+distance from the object prediction to the gripper (medians, metres).
 """
 import argparse
 import json
@@ -58,8 +62,25 @@ def main():
     else:
         moving = gt[:, 0, :2].norm(dim=1) > 0.01
         cos = torch.nn.functional.cosine_similarity(pred[moving, 0, :2], gt[moving, 0, :2], dim=1)
+    focus = {}
+    if getattr(pol, "focus_head", None) is not None:
+        # where the auxiliary focus head puts the named object / destination, against the truth
+        # (metres), and how far the gripper is from the object: if the keypoints track the
+        # gripper, the error grows with that distance
+        from models.policy import FOCUS_SCALE
+        with torch.no_grad():
+            f = pol.encode_frames(obs["top"], obs["wrist"])
+            kp = pol.context(f, obs["instruction"], n)[4]
+            fp = pol.focus_head(kp).reshape(n, 2, 2) * FOCUS_SCALE
+        tf = torch.from_numpy(ds.focus_xy[idx])
+        err = (fp - tf).norm(dim=-1)
+        grip_obj = (tf[:, 0] - obs["state"][:, :2]).norm(dim=-1)
+        err_to_grip = (fp[:, 0] - obs["state"][:, :2]).norm(dim=-1)
+        focus = {"focus_err_object_m": float(err[:, 0].median()), "focus_err_destination_m": float(err[:, 1].median()),
+                 "gripper_to_object_m": float(grip_obj.median()),
+                 "object_prediction_to_gripper_m": float(err_to_grip.median())}
     print(json.dumps({
-        "run": a.run, "frames": n, "moving_frames": int(moving.sum()),
+        "run": a.run, "frames": n, "moving_frames": int(moving.sum()), **focus,
         "at_step": a.at_step,
         ("xy_cosine_first_8_actions" if a.at_step is not None else "xy_cosine_first_action"):
             float(cos.mean()) if moving.any() else None,

@@ -303,14 +303,21 @@ class Policy(nn.Module):
         b = torch.distributions.Beta(torch.tensor(c.beta_alpha), torch.tensor(c.beta_beta)).sample((B,))
         return ((c.beta_s - b) / c.beta_s).clamp(0.0, 1.0).to(device)
 
-    def forward(self, batch: dict, noise_samples: int = 1, focus_weight: float = 1.0):
+    def forward(self, batch: dict, noise_samples: int = 1, focus_weight: float = 1.0, focus_near: float = 0.0):
         """Flow-matching loss, Eq. (flow_loss): ``E || v(a_k, k, z, s) - (a - eps) ||^2`` (mean
         over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``.
 
         ``noise_samples`` = n draws n pairs (eps, k) per observation: the context (perceptor,
         fusion, keypoints) is computed once and repeated n times for the action head, so the
         loss estimate has n times lower variance for the price of the action head only
-        (the design notes' working prototype used 4)."""
+        (the design notes' working prototype used 4).
+
+        With ``config.focus_aux`` and a ``focus_xy`` ``(B, 2, 2)`` entry in the batch, adds
+        ``focus_weight`` x the mean squared error of the focus head's prediction (in units of
+        ``FOCUS_SCALE`` m); ``info["loss"]`` stays the flow-matching loss alone.  ``focus_near``
+        > 0 (metres) weights each point by ``min(1, |point - gripper xy| / focus_near)``: most
+        demo frames have the gripper at the block, where a keypoint that tracks the gripper
+        is "right", so without it the head learns to find the gripper, not the block."""
         self._check_fitted()
         n = int(noise_samples)
         if n < 1:
@@ -329,8 +336,16 @@ class Policy(nn.Module):
         aux = None
         if self.focus_head is not None and batch.get("focus_xy") is not None:
             # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres
-            tgt = _tensor(batch["focus_xy"], "focus_xy").to(an.device).reshape(B, 4) / FOCUS_SCALE
-            aux = ((self.focus_head(kp) - tgt) ** 2).mean()
+            tgt = _tensor(batch["focus_xy"], "focus_xy").to(an.device).reshape(B, 2, 2) / FOCUS_SCALE
+            se = ((self.focus_head(kp).reshape(B, 2, 2) - tgt) ** 2).sum(-1)       # (B, 2)
+            if focus_near > 0:
+                # down-weight points the gripper is at (a readout that tracks the gripper is right
+                # there anyway): weight min(1, distance / focus_near) per point
+                d = (tgt - s_raw[:, None, :2] / FOCUS_SCALE).norm(dim=-1) * FOCUS_SCALE
+                w = (d / focus_near).clamp(max=1.0)
+                aux = (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
+            else:
+                aux = se.mean() / 2
         if n > 1:  # sample j of observation b sits at row b * n + j
             rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
             ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Issue 6's benchmarks in one go, on an otherwise idle machine (2 threads each, one after the
+# other); every script prints JSON lines, collected under docs/perf/ (about 12 minutes here).
+#
+#   bash bench/perf.sh            # full run
+#   QUICK=1 bash bench/perf.sh    # smoke run (--quick everywhere), output in /tmp/perf-quick
+set -eu
+cd "$(dirname "$0")/.."
+Q=${QUICK:+--quick}
+OUT=${QUICK:+/tmp/perf-quick}
+OUT=${OUT:-docs/perf}
+mkdir -p "$OUT"
+run() {  # run NAME script args...
+  local name=$1; shift
+  echo "== $name: python3 $* $Q" >&2
+  python3 "$@" $Q > "$OUT/$name.jsonl.tmp" && mv "$OUT/$name.jsonl.tmp" "$OUT/$name.jsonl"
+}
+run layers bench/bench_layers.py --threads 2
+run head bench/bench_head.py --threads 2
+run perception bench/bench_perception.py --threads 2
+run e2e bench/bench_e2e.py --threads 2 --bf16
+echo "done: $OUT/{layers,head,perception,e2e}.jsonl" >&2
