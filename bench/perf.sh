@@ -4,6 +4,7 @@
 #
 #   bash bench/perf.sh            # full run
 #   QUICK=1 bash bench/perf.sh    # smoke run (--quick everywhere), output in /tmp/perf-quick
+#   THREADS=1 bash bench/perf.sh  # one thread per benchmark (default 2)
 set -eu
 cd "$(dirname "$0")/.."
 Q=${QUICK:+--quick}
@@ -15,8 +16,9 @@ run() {  # run NAME script args...
   echo "== $name: python3 $* $Q" >&2
   python3 "$@" $Q > "$OUT/$name.jsonl.tmp" && mv "$OUT/$name.jsonl.tmp" "$OUT/$name.jsonl"
 }
-run layers bench/bench_layers.py --threads 2
-run head bench/bench_head.py --threads 2
-run perception bench/bench_perception.py --threads 2
-run e2e bench/bench_e2e.py --threads 2 --bf16
+T=${THREADS:-2}
+run layers bench/bench_layers.py --threads $T
+run head bench/bench_head.py --threads $T
+run perception bench/bench_perception.py --threads $T
+run e2e bench/bench_e2e.py --threads $T --bf16
 echo "done: $OUT/{layers,head,perception,e2e}.jsonl" >&2

@@ -70,7 +70,8 @@ def _frame_instructions(frames: dict, n: int) -> list:
 
 def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int = 32, lr: float = 1e-3,
                       mask_ratio: float = 0.5, group_order: int = 8, backbone: Backbone | None = None,
-                      log_every: int = 50, log=print, ground_weight: float = 1.0, bf16: bool = False, **backbone_kwargs):
+                      log_every: int = 50, log=print, ground_weight: float = 1.0, bf16: bool = False,
+                      ground_near: float = 0.05, **backbone_kwargs):
     """Pretrain a :class:`Backbone` on simulator frames and return it (unfrozen; the caller saves).
 
     Args:
@@ -82,6 +83,12 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
         bf16: bfloat16 autocast on CPU (measured slower than fp32 for this small model here).
         group_order: rotation augmentation of the top frames over C_u (default C_8).
         backbone: start from this backbone (default: ``Backbone(**backbone_kwargs)``).
+        ground_near: metres; when ``frames`` has ``state`` (gripper xy first), each grounding
+            point is weighted by ``min(1, |point - gripper xy| / ground_near)`` (0 = unweighted).
+            In demonstrations the gripper sits on the block in most frames, so an unweighted
+            grounding loss is lowest for features that locate the *gripper*; measured: such a
+            backbone's object estimate at the start of an episode lies 4 cm from the gripper
+            and 10 cm from the block.
     Returns:
         the trained Backbone; ``backbone.pretrain_log`` holds the loss curve (list of dicts).
     """
@@ -91,6 +98,11 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
     wrist = torch.as_tensor(np.asarray(frames["wrist"]))
     focus = torch.as_tensor(np.asarray(frames["focus_xy"]), dtype=torch.float32)
     N = top.shape[0]
+    grip = None
+    if ground_near > 0 and frames.get("state") is not None:
+        grip = torch.as_tensor(np.asarray(frames["state"]), dtype=torch.float32)[:, :2]
+        if grip.shape[0] != N:
+            raise ValueError(f"frames['state'] has {grip.shape[0]} rows for {N} frames")
     if top.ndim != 4 or top.shape[-1] != 3 or top.dtype != torch.uint8:
         raise ValueError(f"frames['top'] must be uint8 (N, H, W, 3), got {tuple(top.shape)} {top.dtype}")
     if wrist.shape != top.shape or focus.shape != (N, 2, 2):
@@ -135,7 +147,11 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
             pred = heads.grounding(fused[:, :n * n]).float()
         target = _patchify(torch.cat([x[:r], w[:r]]), p)
         rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
-        g_loss = F.mse_loss(pred, fxy)
+        if grip is not None:  # down-weight points at the gripper (see ground_near)
+            wts = ((focus[idx] - grip[idx][:, None]).norm(dim=-1) / ground_near).clamp(max=1.0)  # (B, 2)
+            g_loss = (((pred - fxy) ** 2).mean(-1) * wts).sum() / wts.sum().clamp_min(1e-6)
+        else:
+            g_loss = F.mse_loss(pred, fxy)
         loss = rec_loss + ground_weight * g_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -169,7 +185,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     from sim.data import DemoDataset
     ds = DemoDataset(args.data)
-    frames = dict(top=ds.top, wrist=ds.wrist, focus_xy=ds.focus_xy, instructions=ds.instructions,
+    frames = dict(top=ds.top, wrist=ds.wrist, focus_xy=ds.focus_xy, state=ds.state, instructions=ds.instructions,
                   frame_episode=ds.frame_episode)
     print(f"pretraining on {len(ds)} frames from {ds.num_episodes} episodes")
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,

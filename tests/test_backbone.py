@@ -85,3 +85,23 @@ def test_pretrain_tiny_decreases_loss(tmp_path):
     assert Backbone.load(tmp_path / "bb.safetensors").fingerprint() == bb.fingerprint()
     with pytest.raises(ValueError, match="focus_xy"):
         pretrain_backbone(dict(frames, focus_xy=focus[:, :1]), steps=1, **BK)
+
+
+def test_pretrain_grounding_weights_points_away_from_the_gripper():
+    """With ``state`` in the frames, grounding points at the gripper get weight ~0: when every
+    focus point sits on the gripper the grounding loss vanishes; far away it is the plain MSE."""
+    rng = np.random.default_rng(1)
+    N = 16
+    top = rng.integers(0, 255, (N, 32, 32, 3), dtype=np.uint8)
+    focus = rng.uniform(-0.15, 0.15, (N, 2, 2)).astype(np.float32)
+    state = np.zeros((N, 6), np.float32)
+    base = dict(top=top, wrist=top.copy(), focus_xy=focus, instruction=["a"] * N)
+    at_grip = dict(base, focus_xy=np.repeat(state[:, None, :2], 2, 1), state=state)
+    bb = pretrain_backbone(at_grip, steps=2, batch=4, log_every=1, log=None, **BK)
+    assert all(r["ground"] == 0.0 for r in bb.pretrain_log)
+    far = dict(base, state=np.full((N, 6), 5.0, np.float32))  # gripper far from every point: weight 1
+    a = pretrain_backbone(far, steps=2, batch=4, log_every=1, log=None, seed=3, **BK).pretrain_log
+    b = pretrain_backbone(base, steps=2, batch=4, log_every=1, log=None, seed=3, **BK).pretrain_log
+    assert a[0]["ground"] == pytest.approx(b[0]["ground"], rel=1e-5)
+    with pytest.raises(ValueError, match="state"):
+        pretrain_backbone(dict(base, state=state[:3]), steps=1, **BK)
