@@ -36,13 +36,14 @@ narrow() {
 
 # The frozen backbone used for every run below (fingerprint d1006dba2ebfd940 here) was pretrained by
 # train.py's first run on the pick_place, stack and align demos (1000 steps, seed 0), collected
-# before the random gripper start existed (start radius 0); recreate it the same way when missing.
+# before the random gripper start existed (start radius 0) and with the unweighted grounding loss
+# (--ground-near 0); recreate it the same way when missing.
 if [ ! -f checkpoints/backbone.safetensors ]; then
   for t in pick_place stack align; do
     [ -f data/$t-relative/index.json ] || python3 -m sim.collect --task $t --episodes 100 --start-radius 0 --out data/$t-relative
   done
   python3 -m models.pretrain --data data/pick_place-relative data/stack-relative data/align-relative \
-    --steps 1000 --seed 0 --out checkpoints/backbone.safetensors
+    --steps 1000 --seed 0 --ground-near 0 --out checkpoints/backbone.safetensors
 fi
 
 # the demos are shared by both queues: create them before forking

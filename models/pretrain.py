@@ -180,6 +180,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="output .safetensors path (config in PATH.json)")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--ground-near", type=float, default=0.05,
+                    help="metres: down-weight grounding points within this distance of the gripper (0 = off, "
+                         "the behaviour before the option existed)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -189,7 +192,7 @@ def main(argv=None) -> int:
                   frame_episode=ds.frame_episode)
     print(f"pretraining on {len(ds)} frames from {ds.num_episodes} episodes")
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
-                           image_size=int(ds.top.shape[1]))
+                           ground_near=args.ground_near, image_size=int(ds.top.shape[1]))
     bb.save(args.out)
     with open(args.out + ".log.json", "w") as f:
         json.dump(bb.pretrain_log, f)

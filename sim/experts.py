@@ -88,11 +88,10 @@ class Expert:
         dp, dyaw = self._obj(info, self.spec.dest)
         off = p - cur[:3]                       # held object relative to the pinch point
         if self.spec.name == "align":
-            rel = float(wrap_angle(yaw - cur[3]))  # bar yaw relative to the gripper
+            # turn the held bar onto the marker's axis (the member of {dyaw + k*pi} nearest the
+            # bar's current yaw); the gripper turns by the same angle
             want_bar = _nearest_yaw(dyaw, math.pi, yaw)
             place_yaw = cur[3] + float(wrap_angle(want_bar - yaw))
-            place_yaw = _nearest_yaw(place_yaw, math.pi, cur[3]) if False else place_yaw
-            _ = rel
         else:
             place_yaw = cur[3]
         turn = float(wrap_angle(place_yaw - cur[3]))
