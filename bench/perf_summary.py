@@ -92,10 +92,13 @@ def perception(d):
     sfa = [r for r in rs if r.get("case") == "sfa"]
     if sfa:
         print(f"\nstochastic frame averaging, C_{sfa[0]['u']} (k of |G| rotations; error = mean relative equivariance error of z_eq over g != 0):\n")
-        print("| k | equivariance error | invariance error of z_inv | time / full FA, batch 1 | batch 32 |\n|---|---|---|---|---|")
+        bs = list(sfa[0]["timing"])  # e.g. B1, B32
+        print("| k | equivariance error | invariance error of z_inv | " + " | ".join(f"time / full FA, batch {b[1:]}" for b in bs)
+              + " |\n|---|---|---|" + "---|" * len(bs))
         for r in sfa:
             t = r["timing"]
-            print(f"| {r['k']} | {r['eq_err_g_ne_0']:.3f} | {r['inv_err']:.3f} | {t['B1']['ratio_sfa_over_full']:.2f} | {t['B32']['ratio_sfa_over_full']:.2f} |")
+            print(f"| {r['k']} | {r['eq_err_g_ne_0']:.3f} | {r['inv_err']:.3f} | "
+                  + " | ".join(f"{t[b]['ratio_sfa_over_full']:.2f}" if b in t else "-" for b in bs) + " |")
     print()
 
 
