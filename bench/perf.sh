@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Issue 6's benchmarks in one go, on an otherwise idle machine (2 threads each, one after the
-# other); every script prints JSON lines, collected under docs/perf/ (about 12 minutes here).
+# other); every script prints JSON lines, collected under docs/perf/ (5 min 40 s here).
 #
 #   bash bench/perf.sh            # full run
 #   QUICK=1 bash bench/perf.sh    # smoke run (--quick everywhere), output in /tmp/perf-quick
