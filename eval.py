@@ -49,7 +49,8 @@ def load_policy(run: str | Path, device="cpu"):
                           flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
                           # runs from before these options were built without them
                           context_pos=pc.get("context_pos", False), keypoints=pc.get("keypoints", 0),
-                          focus_aux=pc.get("focus_aux", False), focus_relative=pc.get("focus_relative", False))
+                          focus_aux=pc.get("focus_aux", False), focus_relative=pc.get("focus_relative", False),
+                          focus_oracle=pc.get("focus_oracle", False))
     policy.load_state_dict(load_file(str(weights)))
     policy.to(device).eval()
     policy.run_config = cfg
@@ -105,6 +106,8 @@ def rollout_task(policy, task: str, episodes: int, workers: int = 2, seed_base: 
             while live.any():
                 batch = {"top": torch.from_numpy(obs["top"]).to(device), "wrist": torch.from_numpy(obs["wrist"]).to(device),
                          "state": torch.from_numpy(obs["state"]).to(device), "instruction": list(obs["instruction"])}
+                if policy.config.focus_oracle:  # diagnostic upper bound: the privileged true focus points
+                    batch["focus_xy"] = torch.from_numpy(np.asarray(info["focus_xy"], np.float32)).to(device)
                 chunk = policy.predict_action_chunk(batch).float().cpu().numpy()  # (W, H, A)
                 for t in range(min(n_exec, chunk.shape[1])):
                     act = chunk[:, t]

@@ -70,6 +70,7 @@ class Config:
     focus_aux: bool = True            # auxiliary loss: keypoints -> xy of the named object and destination
     focus_weight: float = 1.0         # weight of that loss (models.policy.Policy.forward)
     focus_relative: bool = True       # the action head also gets those two points minus the gripper xy
+    focus_oracle: bool = False        # diagnostic: use the TRUE points there (privileged; eval passes them too)
     focus_near: float = 0.05          # metres: down-weight focus points the gripper is at (0 = off)
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
@@ -376,7 +377,8 @@ def main(argv=None):
                           horizon=cfg.horizon, fields=cfg.fields, depth=cfg.depth, heads=cfg.heads,
                           flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps, keypoints=cfg.keypoints,
                           focus_aux=cfg.focus_aux and cfg.keypoints > 0,
-                          focus_relative=cfg.focus_relative and cfg.focus_aux and cfg.keypoints > 0)
+                          focus_relative=cfg.focus_relative and cfg.focus_aux and cfg.keypoints > 0,
+                          focus_oracle=cfg.focus_oracle)
     policy.fit_normalizer(dataset.state, dataset.actions)
     feats = feature_cache(cfg, policy, dataset, dirs)
     policy.to(device)

@@ -83,6 +83,7 @@ class PolicyConfig:
     keypoints: int = 8        # spatial-softmax keypoint channels fed to the state token (0 = none)
     focus_aux: bool = False   # auxiliary head: keypoints -> xy of the object to move and of its destination
     focus_relative: bool = False  # feed the focus head's prediction minus the gripper xy to the action head
+    focus_oracle: bool = False    # diagnostic upper bound: feed the TRUE focus_xy (privileged) instead of the prediction
 
 
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
@@ -145,6 +146,8 @@ class Policy(nn.Module):
         # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
         # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
         # as their tokens are)
+        if c.focus_oracle and not c.focus_relative:
+            raise ValueError("focus_oracle needs focus_relative (it replaces the prediction that feature uses)")
         if c.focus_relative and not c.focus_aux:
             raise ValueError("focus_relative needs focus_aux (it feeds the focus head's prediction)")
         if c.focus_aux and not K:
@@ -282,15 +285,23 @@ class Policy(nn.Module):
             raise ValueError(f"state batch {s.shape[0]} != {B}")
         return s.to(self._top_mask.device)
 
-    def head_extra(self, keypoints, state_raw):
+    def head_extra(self, keypoints, state_raw, focus_xy=None):
         """The action head's extra features: ``keypoints`` ``(B, keypoint_rep.dim)``, and with
         ``focus_relative`` also ``focus_head(keypoints) - gripper xy`` (object and destination
         relative to the gripper, in ``FOCUS_SCALE`` m: two rho_1 vectors, so equivariant when
-        the keypoints are).  ``state_raw`` ``(B, state_dim)`` in raw units (xy first)."""
+        the keypoints are).  ``state_raw`` ``(B, state_dim)`` in raw units (xy first).  With
+        ``focus_oracle`` the true ``focus_xy`` ``(B, 2, 2)`` (metres, privileged: the env's
+        ``info["focus_xy"]``) replaces the prediction -- an upper-bound diagnostic only."""
         if keypoints is None or not self.config.focus_relative:
             return keypoints
         B = keypoints.shape[0]
-        rel = self.focus_head(keypoints).reshape(B, 2, 2) - state_raw[:, None, :2] / FOCUS_SCALE
+        if self.config.focus_oracle:
+            if focus_xy is None:
+                raise ValueError("a focus_oracle policy needs the true 'focus_xy' (B, 2, 2) in its batch/observation")
+            pred = _tensor(focus_xy, "focus_xy").to(keypoints.device).reshape(B, 2, 2) / FOCUS_SCALE
+        else:
+            pred = self.focus_head(keypoints).reshape(B, 2, 2)
+        rel = pred - state_raw[:, None, :2] / FOCUS_SCALE
         return torch.cat([keypoints, rel.reshape(B, 4)], dim=-1)
 
     def _check_fitted(self):
@@ -331,7 +342,7 @@ class Policy(nn.Module):
         s = self.state_norm.normalize(s_raw)
         feats = self._features_from(batch, B)
         ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
-        extra = self.head_extra(kp, s_raw)
+        extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
         an = self.action_norm.normalize(a)
         aux = None
         if self.focus_head is not None and batch.get("focus_xy") is not None:
@@ -376,7 +387,7 @@ class Policy(nn.Module):
         B = s.shape[0]
         feats = features if features is not None else self._features_from(obs, B)
         ctx, cmask, inv, imask, kp = self.context(feats, obs["instruction"], B)
-        extra = self.head_extra(kp, s)
+        extra = self.head_extra(kp, s, obs.get("focus_xy"))
         ctx, cmask = self.actor.prepare_context(ctx, cmask, inv, imask)
         sn = self.state_norm.normalize(s)
         H, A = self.config.horizon, self.action_dim

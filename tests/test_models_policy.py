@@ -166,3 +166,18 @@ def test_noise_samples_and_focus_aux(variant):
             y = pred(top)
             for g in range(4):
                 torch.testing.assert_close(pred(rotate_image(top, g, 4)), rep.act(g, y), atol=1e-4, rtol=1e-4)
+
+
+def test_focus_oracle_diagnostic():
+    """focus_oracle feeds the true focus points (privileged) to the head: it needs them in the
+    batch / observation, and it needs focus_relative."""
+    p = _policy("baseline", keypoints=2, focus_aux=True, focus_relative=True, focus_oracle=True)
+    b = dict(_batch(), focus_xy=torch.randn(3, 2, 2) * 0.1)
+    loss, info = p(b)
+    assert np.isfinite(info["loss"])
+    out = p.predict_action_chunk(b)
+    assert out.shape == (3, 4, 5)
+    with pytest.raises(ValueError, match="focus_xy"):
+        p.predict_action_chunk({k: v for k, v in b.items() if k != "focus_xy"})
+    with pytest.raises(ValueError, match="focus_relative"):
+        _policy("baseline", keypoints=2, focus_aux=True, focus_oracle=True)
