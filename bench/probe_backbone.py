@@ -24,15 +24,6 @@ import numpy as np
 import torch
 
 
-def ridge_rmse(X, Y, ntr, lam):
-    X = X.double()
-    Y = Y.double()
-    mu, ym = X[:ntr].mean(0), Y[:ntr].mean(0)
-    Xtr, Xte = X[:ntr] - mu, X[ntr:] - mu
-    W = torch.linalg.solve(Xtr.T @ Xtr + lam * torch.eye(X.shape[1], dtype=torch.float64), Xtr.T @ (Y[:ntr] - ym))
-    return float(((Xte @ W + ym - Y[ntr:]) ** 2).mean().sqrt())
-
-
 def ridge_predict(Xtr, Ytr, Xte, lam):
     """Ridge regression fitted on (Xtr, Ytr), predictions for Xte."""
     Xtr, Ytr, Xte = Xtr.double(), Ytr.double(), Xte.double()
@@ -40,6 +31,12 @@ def ridge_predict(Xtr, Ytr, Xte, lam):
     A = Xtr - mu
     W = torch.linalg.solve(A.T @ A + lam * torch.eye(A.shape[1], dtype=torch.float64), A.T @ (Ytr - ym))
     return (Xte - mu) @ W + ym
+
+
+def ridge_rmse(X, Y, ntr, lam):
+    """Held-out RMSE of a ridge regression fitted on the first ``ntr`` rows."""
+    P = ridge_predict(X[:ntr], Y[:ntr], X[ntr:], lam)
+    return float(((P - Y[ntr:].double()) ** 2).mean().sqrt())
 
 
 def softargmax_rmse(tok, y, ntr, centers, steps=600, lr=3e-3, scale=0.2):
