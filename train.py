@@ -43,8 +43,9 @@ class Config:
     data_fraction: float = 1.0        # fraction of demos per task (sample-efficiency runs)
     episodes: int = 100               # demonstrations collected per task when missing
     data_dir: str = "data"            # datasets live in DATA_DIR/<task>
-    backbone: str = "checkpoints/backbone.safetensors"  # frozen backbone (pretrained if missing)
+    backbone: str = "checkpoints/backbone-scenes.safetensors"  # frozen backbone (pretrained if missing)
     pretrain_steps: int = 1000
+    pretrain_scenes: int = 3000       # extra single-frame scenes per task for pretraining (sim.collect.scene_frames)
     cache_dir: str = "cache"          # frozen-backbone features, keyed by weights + data
     steps: int = 2000
     batch_size: int = 64
@@ -206,15 +207,19 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
 
 
 def ensure_backbone(cfg: Config, dataset):
-    """Load the frozen backbone, pretraining it on the demo frames the first time."""
+    """Load the frozen backbone, pretraining it the first time on the demo frames plus
+    ``pretrain_scenes`` single-frame full-circle scenes per task with the gripper anywhere
+    (``sim.collect.scene_frames``, seeds 500000+), so that grounding finds the objects rather
+    than the gripper (the demos' gripper sits on the object in most frames)."""
     from models.backbone import Backbone
-    from models.pretrain import pretrain_backbone
+    from models.pretrain import pretrain_backbone, pretrain_frames
 
     path = Path(cfg.backbone)
     if is_main() and not path.exists():
         log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
         path.parent.mkdir(parents=True, exist_ok=True)
-        frames = dict(dataset.frames(), instructions=dataset.instructions)
+        frames = pretrain_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
+        log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos)")
         bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log)
         bb.save(path)
     if dist.is_initialized():

@@ -52,6 +52,8 @@ def main():
         n = len(idx)
     obs = {"top": torch.from_numpy(ds.top[idx]), "wrist": torch.from_numpy(ds.wrist[idx]),
            "state": torch.from_numpy(ds.state[idx]), "instruction": [ds.instructions[ds.frame_episode[i]] for i in idx]}
+    if pol.config.focus_oracle:  # the privileged points an oracle run reads (as eval passes them)
+        obs["focus_xy"] = torch.from_numpy(ds.focus_xy[idx])
     gt = torch.from_numpy(np.stack([ds.actions[ds.chunk_frames(int(i))[0]] for i in idx]))
     with torch.no_grad():
         pred = torch.stack([pol.predict_action_chunk(obs) for _ in range(a.samples)]).mean(0)

@@ -16,15 +16,19 @@ mkdir -p "$R" runs
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0"
 
+stamp() { echo "$(date -u +%FT%TZ) $*" >> runs/reproduce-times.log; }
 train() {  # train OUT [flags...]
   local out=$1; shift
   [ -f "$out/model.safetensors" ] && return 0
+  local t0=$SECONDS
   python3 train.py $COMMON --out "$out" "$@" > "$out.log" 2>&1 || { echo "FAILED: train $out (see $out.log)"; return 1; }
+  stamp "train $out $((SECONDS - t0)) s"
 }
 result() {  # result FILE eval-args...
   local f=$1; shift
   [ -s "$f" ] && return 0
-  if python3 eval.py "$@" --json > "$f.tmp" 2> "$f.err"; then mv "$f.tmp" "$f"; rm -f "$f.err"
+  local t0=$SECONDS
+  if python3 eval.py "$@" --json > "$f.tmp" 2> "$f.err"; then mv "$f.tmp" "$f"; rm -f "$f.err"; stamp "eval $f $((SECONDS - t0)) s"
   else echo "FAILED: eval $f (see $f.err)"; fi
 }
 success() { train "$@" && result "$R/success-$(basename "$1").json" success --run "$1" --episodes 50 --workers 1; }
@@ -33,18 +37,6 @@ narrow() {
     result "$R/rotation-$(basename "$1").json" rotation --run "$1" --episodes 10 --workers 1
     result "$R/orientation-$(basename "$1").json" orientation-shift --run "$1" --episodes 10 --workers 1; }
 }
-
-# The frozen backbone used for every run below (fingerprint d1006dba2ebfd940 here) was pretrained by
-# train.py's first run on the pick_place, stack and align demos (1000 steps, seed 0), collected
-# before the random gripper start existed (start radius 0) and with the unweighted grounding loss
-# (--ground-near 0); recreate it the same way when missing.
-if [ ! -f checkpoints/backbone.safetensors ]; then
-  for t in pick_place stack align; do
-    [ -f data/$t-relative/index.json ] || python3 -m sim.collect --task $t --episodes 100 --start-radius 0 --out data/$t-relative
-  done
-  python3 -m models.pretrain --data data/pick_place-relative data/stack-relative data/align-relative \
-    --steps 1000 --seed 0 --ground-near 0 --out checkpoints/backbone.safetensors
-fi
 
 # the demos are shared by both queues: create them before forking
 python3 -c "
@@ -58,11 +50,17 @@ for d, kw in (('data/place-relative', {'start_radius': 0.1}),
         print(collect('place', 100, d, env_kwargs=kw, progress=False))
 "
 
+# The frozen backbone used for every run below, pretrained as a clean clone's `python3 train.py` does
+# (train.py's ensure_backbone): the place demos plus 3000 single-frame scenes with the gripper
+# anywhere (sim.collect.scene_frames, seeds 500000+), heatmap grounding loss, 1000 steps, seed 0.
+[ -f checkpoints/backbone-scenes.safetensors ] || python3 -m models.pretrain --data data/place-relative \
+  --steps 1000 --seed 0 --out checkpoints/backbone-scenes.safetensors
+
 # Queues in priority order: seed 0 of every variant and the rotation-generalisation runs first.
 queue_a() {
   success runs/place-baseline-s0 --variant baseline --seed 0
-  success runs/place-equiactor-s0 --variant equiactor --seed 0
   narrow runs/narrow-baseline --variant baseline
+  success runs/place-equiactor-s0 --variant equiactor --seed 0
   narrow runs/narrow-equiactor --variant equiactor
   success runs/place-baseline-s1 --variant baseline --seed 1
   success runs/place-equiactor-s1 --variant equiactor --seed 1

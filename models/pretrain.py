@@ -45,10 +45,13 @@ class PretrainHeads(nn.Module):
         self.affine = nn.Linear(2, 2)
         self.register_buffer("centers", patch_centers(bb.grid).float() / (bb.grid / 2))  # (N, 2) x right, y up
 
-    def grounding(self, fused_vision):  # (B, N, D) -> (B, 2, 2)
-        w = self.ground(fused_vision).softmax(dim=1)  # (B, N, 2)
-        xy = torch.einsum("bnk,nc->bkc", w, self.centers)
-        return self.affine(xy)
+    def grounding(self, fused_vision, affine: bool = True):
+        """``(B, N, D)`` fused top tokens -> (xy ``(B, 2, 2)``, logits ``(B, N, 2)``): a softmax
+        over the tokens per point, its soft-argmax over the patch centres (units of the image
+        half-width, x right, y up), through the learned affine map when ``affine``."""
+        logits = self.ground(fused_vision)  # (B, N, 2)
+        xy = torch.einsum("bnk,nc->bkc", logits.softmax(dim=1), self.centers)
+        return (self.affine(xy) if affine else xy), logits
 
 
 def _patchify(x, p):  # (B, 3, H, W) -> (B, N, 3*p*p), row-major tokens
@@ -68,10 +71,37 @@ def _frame_instructions(frames: dict, n: int) -> list:
     return ins
 
 
+@torch.no_grad()
+def grounding_error(bb: Backbone, heads: PretrainHeads, frames: dict, scale: float, affine: bool = False,
+                    batch: int = 64) -> dict:
+    """Mean distance (cm) between the grounding head's points and ``frames['focus_xy']`` on
+    unrotated frames: ``{"eval_mover_cm", "eval_dest_cm"}``.  ``scale`` = metres per output unit."""
+    bb.eval()
+    top = torch.as_tensor(np.asarray(frames["top"]))
+    wrist = torch.as_tensor(np.asarray(frames["wrist"]))
+    focus = torch.as_tensor(np.asarray(frames["focus_xy"]), dtype=torch.float32)
+    instr = _frame_instructions(frames, top.shape[0])
+    n, errs = bb.grid, []
+    for i in range(0, top.shape[0], batch):
+        x = top[i:i + batch].permute(0, 3, 1, 2).float() / 255.0
+        w = wrist[i:i + batch].permute(0, 3, 1, 2).float() / 255.0
+        B = x.shape[0]
+        x = rotate_all(x, 1, mask=True)[:, 0]  # the inscribed-disk mask the training frames have
+        tok = bb.vit(torch.cat([x, w]))
+        wt = F.adaptive_avg_pool2d(tok[B:].transpose(1, 2).reshape(B, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
+        ids, lm = bb.encode_text(instr[i:i + B])
+        fused = bb.fuse(bb.in_proj(tok[:B]), wt, ids, lm)
+        pred, _ = heads.grounding(fused[:, :n * n], affine=affine)
+        errs.append((pred * scale - focus[i:i + B]).norm(dim=-1))
+    e = torch.cat(errs) * 100
+    return {"eval_mover_cm": float(e[:, 0].mean()), "eval_dest_cm": float(e[:, 1].mean())}
+
+
 def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int = 32, lr: float = 1e-3,
                       mask_ratio: float = 0.5, group_order: int = 8, backbone: Backbone | None = None,
                       log_every: int = 50, log=print, ground_weight: float = 1.0, bf16: bool = False,
-                      ground_near: float = 0.05, **backbone_kwargs):
+                      ground_near: float = 0.05, ground_loss: str = "heatmap", half_width: float | None = None,
+                      eval_frames: dict | None = None, **backbone_kwargs):
     """Pretrain a :class:`Backbone` on simulator frames and return it (unfrozen; the caller saves).
 
     Args:
@@ -88,7 +118,19 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
             In demonstrations the gripper sits on the block in most frames, so an unweighted
             grounding loss is lowest for features that locate the *gripper*; measured: such a
             backbone's object estimate at the start of an episode lies 4 cm from the gripper
-            and 10 cm from the block.
+            and 10 cm from the block.  (:func:`sim.collect.scene_frames` supplies frames where
+            the gripper is elsewhere.)
+        ground_loss: ``"heatmap"`` (default): cross-entropy between the per-point softmax over
+            the top tokens and a Gaussian heatmap (sigma = half a patch) around the true point,
+            plus the squared error of the soft-argmax, both in units of the image half-width
+            (``half_width`` metres at table height, default ``sim.scene.TOP_HALF_WIDTH``); or
+            ``"mse"``: the squared error of the affine-mapped soft-argmax in units of the largest
+            |focus_xy| (the objective before the option existed).  The heatmap's gradient does
+            not vanish when the softmax is spread over the whole image, where the soft-argmax
+            sits at the centre whatever the logits favour.
+        eval_frames: optional held-out frames (same layout); at every log row the grounding head
+            is evaluated on them (unrotated) and ``eval_mover_cm`` / ``eval_dest_cm`` (mean
+            distance of the predicted points from the true ones) are logged.
     Returns:
         the trained Backbone; ``backbone.pretrain_log`` holds the loss curve (list of dicts).
     """
@@ -110,6 +152,10 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
     if not torch.isfinite(focus).all():
         raise ValueError("frames['focus_xy'] contains NaN or inf")
     instr = _frame_instructions(frames, N)
+    if ground_loss not in ("heatmap", "mse"):
+        raise ValueError(f"ground_loss must be 'heatmap' or 'mse', got {ground_loss!r}")
+    if half_width is None:
+        from sim.scene import TOP_HALF_WIDTH as half_width
     if backbone is None:
         backbone_kwargs.setdefault("image_size", top.shape[1])
         backbone = Backbone(**backbone_kwargs)
@@ -133,7 +179,8 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
         x = rotate_all(x, u, mask=True)[torch.arange(batch), h]  # random C_u rotation, disk-masked
         th = 2 * math.pi * h.float() / u
         R = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
-        fxy = torch.einsum("bij,bkj->bki", R, focus[idx]) / focus_scale  # (B, 2, 2), rotated
+        fxy = torch.einsum("bij,bkj->bki", R, focus[idx])  # (B, 2, 2) metres, rotated
+        fxy = fxy / (half_width if ground_loss == "heatmap" else focus_scale)
         r = max(1, batch // 2)  # reconstruction on half of the batch (top and wrist), grounding on all
         pm = torch.rand(2 * r, n * n, generator=g) < mask_ratio
         imgs = torch.cat([x[:r], w[:r], x, w])
@@ -144,15 +191,23 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
             wt = F.adaptive_avg_pool2d(clean_w.transpose(1, 2).reshape(batch, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
             ids, lm = bb.encode_text([instr[i] for i in idx.tolist()])
             fused = bb.fuse(bb.in_proj(clean_top), wt, ids, lm)
-            pred = heads.grounding(fused[:, :n * n]).float()
+            pred, logits = heads.grounding(fused[:, :n * n], affine=ground_loss == "mse")
+            pred, logits = pred.float(), logits.float()
         target = _patchify(torch.cat([x[:r], w[:r]]), p)
         rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
+        per_point = ((pred - fxy) ** 2).mean(-1)  # (B, 2)
+        if ground_loss == "heatmap":  # soft targets over the patch centres, sigma = half a patch
+            d2 = ((heads.centers[None, :, None] - fxy[:, None]) ** 2).sum(-1)  # (B, N, 2)
+            target = torch.softmax(-d2 / (2 * (1.0 / n) ** 2), dim=1)
+            ce = -(target * logits.log_softmax(dim=1)).sum(1)  # (B, 2)
         if grip is not None:  # down-weight points at the gripper (see ground_near)
             wts = ((focus[idx] - grip[idx][:, None]).norm(dim=-1) / ground_near).clamp(max=1.0)  # (B, 2)
-            g_loss = (((pred - fxy) ** 2).mean(-1) * wts).sum() / wts.sum().clamp_min(1e-6)
         else:
-            g_loss = F.mse_loss(pred, fxy)
-        loss = rec_loss + ground_weight * g_loss
+            wts = torch.ones_like(per_point)
+        wsum = wts.sum().clamp_min(1e-6)
+        g_loss = (per_point * wts).sum() / wsum
+        g_total = g_loss + ((ce * wts).sum() / wsum if ground_loss == "heatmap" else 0.0)
+        loss = rec_loss + ground_weight * g_total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -160,8 +215,12 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
         sched.step()
         run["rec"] += float(rec_loss.detach()); run["ground"] += float(g_loss.detach()); run["n"] += 1
         if (step + 1) % log_every == 0 or step == steps - 1:
+            scale = half_width if ground_loss == "heatmap" else focus_scale
             row = {"step": step + 1, "rec": run["rec"] / run["n"], "ground": run["ground"] / run["n"],
-                   "ground_rmse_m": math.sqrt(run["ground"] / run["n"]) * focus_scale, "time_s": time.time() - t0}
+                   "ground_rmse_m": math.sqrt(run["ground"] / run["n"]) * scale, "time_s": time.time() - t0}
+            if eval_frames is not None:
+                row.update(grounding_error(bb, heads, eval_frames, scale, affine=ground_loss == "mse"))
+                bb.train()
             curve.append(row)
             if log:
                 log(json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in row.items()}))
@@ -169,6 +228,24 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
     bb.eval()
     bb.pretrain_log = curve
     return bb
+
+
+def pretrain_frames(dataset, scenes: int = 3000, seed: int = 0, seed_start: int = 500_000) -> dict:
+    """The pretraining frames: every frame of ``dataset`` (a ``sim.data.DemoDataset``) plus, per
+    task in it, ``scenes`` single-frame full-circle scenes with the gripper anywhere in the
+    workspace (``sim.collect.scene_frames``, seeds ``seed_start + 100000 * i``).  Layout of
+    :func:`pretrain_backbone`'s ``frames`` (``instruction`` per frame)."""
+    from sim.collect import scene_frames
+    parts = {"top": [dataset.top], "wrist": [dataset.wrist], "state": [dataset.state], "focus_xy": [dataset.focus_xy]}
+    instr = [dataset.instructions[int(e)] for e in dataset.frame_episode]
+    for i, t in enumerate(sorted(set(dataset.tasks)) if scenes > 0 else []):
+        sf = scene_frames(t, scenes, seed_start=seed_start + 100_000 * i, image_size=int(dataset.top.shape[1]), seed=seed)
+        for k in parts:
+            parts[k].append(sf[k])
+        instr += sf["instruction"]
+    frames = {k: np.concatenate(v) for k, v in parts.items()}
+    frames["instruction"] = instr
+    return frames
 
 
 def main(argv=None) -> int:
@@ -180,6 +257,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="output .safetensors path (config in PATH.json)")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--scenes", type=int, default=3000,
+                    help="extra single-frame scenes per task with the gripper anywhere (0 = demo frames only)")
+    ap.add_argument("--ground-loss", default="heatmap", choices=["heatmap", "mse"])
     ap.add_argument("--ground-near", type=float, default=0.05,
                     help="metres: down-weight grounding points within this distance of the gripper (0 = off, "
                          "the behaviour before the option existed)")
@@ -188,11 +268,11 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     from sim.data import DemoDataset
     ds = DemoDataset(args.data)
-    frames = dict(top=ds.top, wrist=ds.wrist, focus_xy=ds.focus_xy, state=ds.state, instructions=ds.instructions,
-                  frame_episode=ds.frame_episode)
-    print(f"pretraining on {len(ds)} frames from {ds.num_episodes} episodes")
+    frames = pretrain_frames(ds, args.scenes, seed=args.seed)
+    print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes)")
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
-                           ground_near=args.ground_near, image_size=int(ds.top.shape[1]))
+                           ground_near=args.ground_near, ground_loss=args.ground_loss,
+                           image_size=int(ds.top.shape[1]))
     bb.save(args.out)
     with open(args.out + ".log.json", "w") as f:
         json.dump(bb.pretrain_log, f)

@@ -94,6 +94,60 @@ def collect(task, episodes, out, control="relative", image_size=64, workers=None
             "control": control, "image_size": image_size, "out": str(out)}
 
 
+def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, heights=(0.06, 0.20),
+                 seed=0) -> dict:
+    """Single-frame scenes for backbone pretraining: reset ``n`` scenes and render them with the
+    gripper at a random point of the workspace disk and a random height in ``heights``.
+
+    In demonstrations the gripper sits on the object to move in most frames, so a grounding
+    loss on demo frames is minimised by locating the *gripper*; these frames decouple the two.
+    Seeds ``seed_start .. seed_start + n - 1`` must be training seeds (below
+    ``sim.EVAL_SEED_BASE``; keep them disjoint from the demonstrations').  ``env_kwargs`` (e.g.
+    a narrow ``sector``) go to ``TabletopEnv``; the gripper xy is drawn uniformly in the
+    sector's part of the workspace disk.
+
+    Returns the layout of ``DemoDataset.frames()`` that :func:`models.pretrain.pretrain_backbone`
+    reads: ``top``/``wrist`` (n, H, W, 3) uint8, ``state`` (n, 6) float32, ``focus_xy``
+    (n, 2, 2) float32 (rows rho_1), ``instruction`` (n strings).
+    """
+    import math
+    import numpy as np
+    from . import scene as S
+    from .env import EVAL_SEED_BASE, TabletopEnv
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if seed_start < 0 or seed_start + n > EVAL_SEED_BASE:
+        raise ValueError(f"scene seeds must lie in [0, {EVAL_SEED_BASE}); got [{seed_start}, {seed_start + n})")
+    kw = dict(env_kwargs or {})
+    kw["start_radius"] = 0.0
+    env = TabletopEnv(task, image_size=image_size, **kw)
+    rng = np.random.default_rng(seed)
+    out = {k: [] for k in ("top", "wrist", "state", "focus_xy", "instruction")}
+    try:
+        for s in range(seed_start, seed_start + n):
+            env.reset(seed=s)
+            r = S.WORKSPACE_RADIUS * math.sqrt(rng.uniform())
+            a = rng.uniform(*env.sector)
+            z = rng.uniform(*heights)
+            t = env._target.copy()
+            t[:3] = [r * math.cos(a), r * math.sin(a), z]
+            env._target = t
+            env._apply_mocap(t)
+            d = env.data
+            d.qpos[env._ee_qpos:env._ee_qpos + 3] = t[:3]
+            import mujoco
+            mujoco.mj_forward(env.model, d)
+            obs = env._obs()
+            for k in ("top", "wrist", "state", "instruction"):
+                out[k].append(obs[k])
+            out["focus_xy"].append(env.focus_xy())
+    finally:
+        env.close()
+    res = {k: np.stack(v) for k, v in out.items() if k != "instruction"}
+    res["instruction"] = out["instruction"]
+    return res
+
+
 def narrow_kwargs(sector_deg=None, yaw_range_deg=None) -> dict:
     """Env kwargs for a restricted scene distribution, from angles in degrees."""
     import math

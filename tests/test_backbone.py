@@ -105,3 +105,30 @@ def test_pretrain_grounding_weights_points_away_from_the_gripper():
     assert a[0]["ground"] == pytest.approx(b[0]["ground"], rel=1e-5)
     with pytest.raises(ValueError, match="state"):
         pretrain_backbone(dict(base, state=state[:3]), steps=1, **BK)
+
+
+def _square_frames(N, seed=0, half_width=0.22, size=32):
+    """Frames with a bright square at focus_xy[:, 0] on a dark image of half-width ``half_width``."""
+    rng = np.random.default_rng(seed)
+    top = np.zeros((N, size, size, 3), np.uint8)
+    focus = rng.uniform(-0.6 * half_width, 0.6 * half_width, (N, 2, 2)).astype(np.float32)
+    for i in range(N):
+        c = (focus[i, 0] / half_width * size / 2 + size / 2).astype(int)
+        top[i, size - c[1] - 2: size - c[1] + 2, c[0] - 2:c[0] + 2] = 255
+    return dict(top=top, wrist=top.copy(), focus_xy=focus, instruction=["put the red block on the blue pad"] * N)
+
+
+def test_pretrain_heatmap_grounding_learns_and_reports_heldout_error():
+    """The heatmap objective (default) localises a bright square; ``eval_frames`` adds the
+    held-out mean distance per point (cm) to every log row, and it falls during training."""
+    torch.manual_seed(0)
+    train, held = _square_frames(96, seed=0), _square_frames(24, seed=1)
+    bb = pretrain_backbone(train, steps=120, batch=16, lr=3e-3, log_every=40, log=None, eval_frames=held, **BK)
+    log = bb.pretrain_log
+    assert {"eval_mover_cm", "eval_dest_cm"} <= set(log[-1])
+    assert all(np.isfinite(r["eval_mover_cm"]) for r in log)
+    assert log[-1]["eval_mover_cm"] < 0.6 * log[0]["eval_mover_cm"]
+    with pytest.raises(ValueError, match="ground_loss"):
+        pretrain_backbone(train, steps=1, ground_loss="l1", **BK)
+    mse = pretrain_backbone(train, steps=2, batch=4, log_every=1, log=None, ground_loss="mse", **BK).pretrain_log
+    assert np.isfinite(mse[-1]["ground"])

@@ -412,3 +412,28 @@ def test_collect_rejects_eval_seeds(tmp_path):
     with pytest.raises(ValueError, match="seeds"):
         sim.collect.collect("stack", 2, tmp_path / "x", seed_start=sim.EVAL_SEED_BASE - 1,
                             progress=False)
+
+
+def test_scene_frames_put_the_gripper_anywhere():
+    """sim.collect.scene_frames: one rendered frame per seed, the gripper at random points of the
+    workspace disk (so it is rarely on the block, unlike in demonstrations), focus_xy from the
+    env, and only training seeds."""
+    from sim import scene as S
+    from sim.collect import scene_frames
+    f = scene_frames("place", 6, seed_start=500_000, image_size=32)
+    assert f["top"].shape == (6, 32, 32, 3) and f["top"].dtype == np.uint8
+    assert f["wrist"].shape == (6, 32, 32, 3) and f["state"].shape == (6, 6) and f["focus_xy"].shape == (6, 2, 2)
+    assert len(f["instruction"]) == 6 and all("block" in s for s in f["instruction"])
+    assert (np.linalg.norm(f["state"][:, :2], axis=1) <= S.WORKSPACE_RADIUS + 1e-6).all()
+    assert np.ptp(f["state"][:, 0]) > 0.02 and np.ptp(f["state"][:, 2]) > 0.01  # xy and height vary
+    env = sim.TabletopEnv("place", image_size=32)
+    _, info = env.reset(seed=500_003)
+    np.testing.assert_allclose(f["focus_xy"][3], info["focus_xy"], atol=1e-6)
+    assert f["instruction"][3] == env.instruction
+    env.close()
+    g = scene_frames("place", 6, seed_start=500_000, image_size=32)
+    assert np.array_equal(f["top"], g["top"])  # deterministic
+    with pytest.raises(ValueError, match="seeds"):
+        scene_frames("place", 2, seed_start=sim.EVAL_SEED_BASE)
+    with pytest.raises(ValueError, match="n must"):
+        scene_frames("place", 0)
