@@ -218,8 +218,9 @@ def ensure_backbone(cfg: Config, dataset):
     if is_main() and not path.exists():
         log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
         path.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.time()
         frames = pretrain_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
-        log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos)")
+        log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
         bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log)
         bb.save(path)
     if dist.is_initialized():

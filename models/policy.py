@@ -413,7 +413,8 @@ class Policy(nn.Module):
         single = np.ndim(obs["state"]) == 1
         if single:
             obs = {"top": np.asarray(obs["top"])[None], "wrist": np.asarray(obs["wrist"])[None],
-                   "state": np.asarray(obs["state"])[None], "instruction": [obs["instruction"]]}
+                   "state": np.asarray(obs["state"])[None], "instruction": [obs["instruction"]],
+                   **({"focus_xy": np.asarray(obs["focus_xy"])[None]} if obs.get("focus_xy") is not None else {})}
         if not self._queue:
             chunk = self.predict_action_chunk(obs)
             for t in range(min(self.config.n_action_steps, chunk.shape[1])):

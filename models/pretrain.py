@@ -268,8 +268,10 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     from sim.data import DemoDataset
     ds = DemoDataset(args.data)
+    t0 = time.time()
     frames = pretrain_frames(ds, args.scenes, seed=args.seed)
-    print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes)")
+    print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes; "
+          f"the scenes took {time.time() - t0:.1f} s)")
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
                            ground_near=args.ground_near, ground_loss=args.ground_loss,
                            image_size=int(ds.top.shape[1]))
