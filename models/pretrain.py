@@ -1,6 +1,7 @@
 """In-project pretraining of the frozen backbone on simulator frames.
 
-``python -m models.pretrain --data DIR [DIR ...] --steps 1000 --batch 32 --out runs/backbone.safetensors``
+``python -m models.pretrain --data DIR [DIR ...] --steps 1000 --batch 32 --out runs/backbone.safetensors
+[--scenes 3000] [--eval-data HELDOUT_DIR]``
 
 Objectives (summed), on batches of (top, wrist, instruction, focus_xy) frames:
 
@@ -260,6 +261,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", type=int, default=3000,
                     help="extra single-frame scenes per task with the gripper anywhere (0 = demo frames only)")
     ap.add_argument("--ground-loss", default="heatmap", choices=["heatmap", "mse"])
+    ap.add_argument("--eval-data", nargs="+", default=None,
+                    help="held-out dataset dirs: log the grounding head's error at step 0 of their episodes")
     ap.add_argument("--ground-near", type=float, default=0.05,
                     help="metres: down-weight grounding points within this distance of the gripper (0 = off, "
                          "the behaviour before the option existed)")
@@ -272,8 +275,15 @@ def main(argv=None) -> int:
     frames = pretrain_frames(ds, args.scenes, seed=args.seed)
     print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes; "
           f"the scenes took {time.time() - t0:.1f} s)")
+    ev = None
+    if args.eval_data:  # the first frame of every held-out episode: the gripper is away from the block
+        ho = DemoDataset(args.eval_data)
+        fe = np.asarray(ho.frame_episode)
+        first = np.r_[True, fe[1:] != fe[:-1]]
+        ev = dict(top=ho.top[first], wrist=ho.wrist[first], focus_xy=ho.focus_xy[first],
+                  instruction=[ho.instructions[int(e)] for e in fe[first]])
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
-                           ground_near=args.ground_near, ground_loss=args.ground_loss,
+                           ground_near=args.ground_near, ground_loss=args.ground_loss, eval_frames=ev,
                            image_size=int(ds.top.shape[1]))
     bb.save(args.out)
     with open(args.out + ".log.json", "w") as f:
