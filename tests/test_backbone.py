@@ -132,3 +132,26 @@ def test_pretrain_heatmap_grounding_learns_and_reports_heldout_error():
         pretrain_backbone(train, steps=1, ground_loss="l1", **BK)
     mse = pretrain_backbone(train, steps=2, batch=4, log_every=1, log=None, ground_loss="mse", **BK).pretrain_log
     assert np.isfinite(mse[-1]["ground"])
+
+
+def test_pretrain_cli_adds_scenes_and_logs_heldout_error(tmp_path, capsys):
+    """``python -m models.pretrain --scenes N --eval-data DIR``: the demo frames plus N scenes
+    per task are pretrained on, the held-out step-0 grounding error is in the saved log, and the
+    backbone loads back."""
+    import json
+
+    import sim
+    from models.pretrain import main, pretrain_frames
+    from sim.data import DemoDataset
+    d = tmp_path / "place"
+    sim.collect.collect("place", 2, d, workers=1, progress=False)
+    ds = DemoDataset([d])
+    fr = pretrain_frames(ds, scenes=3)
+    assert fr["top"].shape[0] == len(ds) + 3 == len(fr["instruction"]) == fr["state"].shape[0]
+    out = tmp_path / "bb.safetensors"
+    assert main(["--data", str(d), "--steps", "2", "--batch", "4", "--scenes", "3", "--eval-data", str(d),
+                 "--out", str(out)]) == 0
+    assert f"{len(ds) + 3} frames" in capsys.readouterr().out
+    log = json.loads((tmp_path / "bb.safetensors.log.json").read_text())
+    assert np.isfinite(log[-1]["eval_mover_cm"]) and np.isfinite(log[-1]["eval_dest_cm"])
+    assert Backbone.load(out).image_size == 64
