@@ -10,8 +10,16 @@ Objectives (summed), on batches of (top, wrist, instruction, focus_xy) frames:
   ViT's mask token;
 * grounding on the fused tokens: the clean top tokens, the wrist tokens and the instruction go
   through the fusion transformer; a head scores every top-image token for "the object to move"
-  and "the destination", a soft-argmax over the patch-centre grid and a learned affine map give
-  ``focus_xy`` (2, 2) (privileged object xy, from the sim), regressed with MSE.
+  and "the destination"; the default ``ground_loss="heatmap"`` trains the per-point softmax over
+  the tokens with cross-entropy against a Gaussian heatmap around ``focus_xy`` (2, 2)
+  (privileged object xy, from the sim) and its soft-argmax over the patch-centre grid with MSE
+  (``"mse"``: the soft-argmax through a learned affine map, MSE only).
+
+The frames should include scenes where the gripper is away from the objects
+(:func:`pretrain_frames` adds :func:`sim.collect.scene_frames` to the demonstrations): in
+demonstrations the gripper sits on the object to move in most frames, and a backbone trained
+on those alone learns to find the gripper (measured at the start of held-out episodes: 9.6-10.1
+cm from the block; with the scenes and the heatmap loss 1.3 cm).
 
 Top frames are rotated by a random element of C_8 (inscribed-disk mask, as the frame-averaged
 perceptor sees them) and ``focus_xy`` is rotated consistently (rho_1).  The heads are discarded;
