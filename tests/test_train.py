@@ -24,7 +24,7 @@ def shared(tmp_path_factory):
 
 def tiny_args(shared, out, variant="equivla", steps=4, **extra):
     args = ["--variant", variant, "--tasks", "pick_place", "--episodes", "3", "--data-dir", shared["data"],
-            "--backbone", shared["backbone"], "--pretrain-steps", "3", "--cache-dir", shared["cache"],
+            "--backbone", shared["backbone"], "--pretrain-steps", "3", "--pretrain-scenes", "8", "--cache-dir", shared["cache"],
             "--steps", str(steps), "--batch-size", "4", "--out", str(out), "--fields", "2", "--depth", "1",
             "--heads", "1", "--ckpt-every", "2", "--log-every", "1", "--eval-episodes", "0", "--group-order", "4",
             "--no-bf16"]
