@@ -111,6 +111,7 @@ def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, he
     (n, 2, 2) float32 (rows rho_1), ``instruction`` (n strings).
     """
     import math
+    import mujoco
     import numpy as np
     from . import scene as S
     from .env import EVAL_SEED_BASE, TabletopEnv
@@ -135,7 +136,6 @@ def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, he
             env._apply_mocap(t)
             d = env.data
             d.qpos[env._ee_qpos:env._ee_qpos + 3] = t[:3]
-            import mujoco
             mujoco.mj_forward(env.model, d)
             obs = env._obs()
             for k in ("top", "wrist", "state", "instruction"):
