@@ -23,13 +23,22 @@ def load(d: Path, name):
     return json.loads(f.read_text()) if f.exists() and f.stat().st_size else None
 
 
-def success_of(d, run):
-    """(successes, episodes) of run on its tasks, or None."""
+def success_of(d, run, task=None):
+    """(successes, episodes) of run on all its tasks (or only on ``task``), or None."""
     j = load(d, f"success-{run}.json")
     if not j:
         return None
     r = next(iter(j["results"].values()))
+    if task is not None:
+        r = r["tasks"].get(task)
+        if r is None:
+            return None
     return r["successes"], r["episodes"]
+
+
+def pooled(parts):
+    ok = [x for x in parts if x]
+    return (sum(x[0] for x in ok), sum(x[1] for x in ok)) if ok else None
 
 
 RUNS = Path("runs")
@@ -93,10 +102,19 @@ def main():
     print("| method | seed 0 | seed 1 | pooled | training loop wall time (s0, s1) |\n|---|---|---|---|---|")
     for v, name in VARIANTS:
         s = [success_of(d, f"place-{v}-s{i}") for i in (0, 1)]
-        ok = [x for x in s if x]
-        pooled = (sum(x[0] for x in ok), sum(x[1] for x in ok)) if ok else None
-        print(f"| {name} | {cell(s[0])} | {cell(s[1])} | {cell(pooled)} | "
+        print(f"| {name} | {cell(s[0])} | {cell(s[1])} | {cell(pooled(s))} | "
               f"{train_time(f'place-{v}-s0')}, {train_time(f'place-{v}-s1')} |")
+
+    tasks = ("place", "pick_place", "stack", "align")
+    print("\n### 1b. Every task: one four-task policy per variant and seed "
+          "(50 episodes per task and seed, the two seeds pooled; Wilson 95% CI)\n")
+    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | training loop wall time (s0, s1) |")
+    print("|---|" + "---|" * (len(tasks) + 2))
+    for v, name in VARIANTS:
+        runs = [f"all-{v}-s{i}" for i in (0, 1)]
+        cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
+        print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
+              f"{train_time(runs[0])}, {train_time(runs[1])} |")
 
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)")

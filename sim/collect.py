@@ -111,7 +111,6 @@ def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, he
     (n, 2, 2) float32 (rows rho_1), ``instruction`` (n strings).
     """
     import math
-    import mujoco
     import numpy as np
     from . import scene as S
     from .env import EVAL_SEED_BASE, TabletopEnv
@@ -130,14 +129,7 @@ def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, he
             r = S.WORKSPACE_RADIUS * math.sqrt(rng.uniform())
             a = rng.uniform(*env.sector)
             z = rng.uniform(*heights)
-            t = env._target.copy()
-            t[:3] = [r * math.cos(a), r * math.sin(a), z]
-            env._target = t
-            env._apply_mocap(t)
-            d = env.data
-            d.qpos[env._ee_qpos:env._ee_qpos + 3] = t[:3]
-            mujoco.mj_forward(env.model, d)
-            obs = env._obs()
+            obs = env.place_gripper([r * math.cos(a), r * math.sin(a), z])
             for k in ("top", "wrist", "state", "instruction"):
                 out[k].append(obs[k])
             out["focus_xy"].append(env.focus_xy())

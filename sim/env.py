@@ -540,6 +540,36 @@ class TabletopEnv(gym.Env):
     def instruction(self) -> str:
         return self._instruction
 
+    def place_gripper(self, xyz, yaw: float | None = None) -> dict:
+        """Teleport the gripper to ``xyz`` (metres, table frame; yaw kept unless ``yaw`` is given)
+        without stepping the physics, and return the new observation.
+
+        The mocap target and the welded gripper body are both moved, then ``mj_forward``
+        recomputes the scene, so the cameras see the gripper there.  The fingers keep their
+        opening.  Used by ``sim.collect.scene_frames`` to render frames with the gripper
+        anywhere in the workspace; call it after ``reset``."""
+        if not self._instruction:
+            raise RuntimeError("place_gripper: call reset() first")
+        p = np.asarray(xyz, dtype=np.float64)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"place_gripper: xyz must be 3 finite numbers (x, y, z in metres), got {xyz!r}")
+        if not S.Z_MIN <= p[2] <= S.Z_MAX:
+            raise ValueError(f"place_gripper: z must lie in [{S.Z_MIN}, {S.Z_MAX}] m (the gripper's range), got {p[2]}")
+        if yaw is not None and not math.isfinite(float(yaw)):
+            raise ValueError(f"place_gripper: yaw must be finite, got {yaw!r}")
+        t = self._target.copy()
+        t[:3] = p
+        if yaw is not None:
+            t[3] = float(wrap_angle(float(yaw)))
+        self._target = t
+        self._apply_mocap(t)
+        d = self.data
+        d.qpos[self._ee_qpos:self._ee_qpos + 3] = t[:3]
+        if yaw is not None:
+            d.qpos[self._ee_qpos + 3:self._ee_qpos + 7] = _yaw_quat(float(t[3]))
+        mujoco.mj_forward(self.model, d)
+        return self._obs()
+
     @property
     def target_pose(self) -> np.ndarray:
         """(4,) commanded gripper pose ``[x, y, z, yaw]`` (the mocap target)."""

@@ -437,3 +437,25 @@ def test_scene_frames_put_the_gripper_anywhere():
         scene_frames("place", 2, seed_start=sim.EVAL_SEED_BASE)
     with pytest.raises(ValueError, match="n must"):
         scene_frames("place", 0)
+
+
+def test_place_gripper_teleports_and_checks_its_input():
+    """TabletopEnv.place_gripper moves the commanded pose and the welded gripper body without
+    stepping physics (objects stay put), and the wrist camera sees the difference."""
+    env = sim.TabletopEnv("place", image_size=32)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.place_gripper([0.0, 0.0, 0.1])
+    obs0, info0 = env.reset(seed=7)
+    obs = env.place_gripper([0.08, -0.05, 0.12], yaw=0.5)
+    np.testing.assert_allclose(env.target_pose, [0.08, -0.05, 0.12, 0.5], atol=1e-9)
+    np.testing.assert_allclose(obs["state"][:3], [0.08, -0.05, 0.12], atol=1e-6)
+    ee = env.data.xpos[env.model.body("ee").id]
+    assert np.linalg.norm(ee[:2] - [0.08, -0.05]) < 0.02  # the body itself moved, not only the target
+    np.testing.assert_allclose(env.object_poses()[0], info0["object_pos"], atol=1e-6)
+    assert not np.array_equal(obs["wrist"], obs0["wrist"])
+    for bad in ([0.0, 0.0], [0.0, float("nan"), 0.1], [0.0, 0.0, 5.0]):
+        with pytest.raises(ValueError, match="place_gripper"):
+            env.place_gripper(bad)
+    with pytest.raises(ValueError, match="yaw"):
+        env.place_gripper([0.0, 0.0, 0.1], yaw=float("inf"))
+    env.close()
