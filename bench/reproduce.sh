@@ -5,33 +5,16 @@
 #
 #   bash bench/reproduce.sh            # everything (several hours on 2 cores)
 #   QUEUE=a bash bench/reproduce.sh    # only queue a (or b)
+#   QUEUE=abs bash bench/reproduce.sh  # only the absolute-control block of Table 1 (two queues;
+#                                      # abs-a / abs-b: one of them)
 #
 # Task: "place" (one block, one pad), relative control, 100 demos, 2000 steps, lr 6e-4, C_8, and
 # train.py's defaults: random gripper start (radius 0.10), 2 noise samples per observation,
 # auxiliary focus loss on the keypoints.
 set -u
 cd "$(dirname "$0")/.."
-R=docs/results
-mkdir -p "$R" runs
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0"
-
-stamp() { echo "$(date -u +%FT%TZ) $*" >> runs/reproduce-times.log; }
-train() {  # train OUT [flags...]
-  local out=$1; shift
-  [ -f "$out/model.safetensors" ] && return 0
-  local t0=$SECONDS
-  python3 train.py $COMMON --out "$out" "$@" > "$out.log" 2>&1 || { echo "FAILED: train $out (see $out.log)"; return 1; }
-  stamp "train $out $((SECONDS - t0)) s"
-}
-result() {  # result FILE eval-args...
-  local f=$1; shift
-  [ -s "$f" ] && return 0
-  local t0=$SECONDS
-  if python3 eval.py "$@" --json > "$f.tmp" 2> "$f.err"; then mv "$f.tmp" "$f"; rm -f "$f.err"; stamp "eval $f $((SECONDS - t0)) s"
-  else echo "FAILED: eval $f (see $f.err)"; fi
-}
-success() { train "$@" && result "$R/success-$(basename "$1").json" success --run "$1" --episodes 50 --workers 1; }
+source bench/lib.sh   # train / result / success, resumable, timed into runs/reproduce-times.log
 narrow() {
   train "$@" --narrow && {
     result "$R/rotation-$(basename "$1").json" rotation --run "$1" --episodes 10 --workers 1
@@ -44,10 +27,11 @@ import sim
 from sim.collect import collect, narrow_kwargs
 from train import NARROW_SECTOR, NARROW_YAW
 import pathlib
-for d, kw in (('data/place-relative', {'start_radius': 0.1}),
-              ('data/place-relative-narrow', dict(narrow_kwargs(NARROW_SECTOR, NARROW_YAW), start_radius=0.1))):
+for d, kw, c in (('data/place-relative', {'start_radius': 0.1}, 'relative'),
+                 ('data/place-relative-narrow', dict(narrow_kwargs(NARROW_SECTOR, NARROW_YAW), start_radius=0.1), 'relative'),
+                 ('data/place-absolute', {'start_radius': 0.1}, 'absolute')):
     if not (pathlib.Path(d) / 'index.json').exists():
-        print(collect('place', 100, d, env_kwargs=kw, progress=False))
+        print(collect('place', 100, d, control=c, env_kwargs=kw, progress=False))
 "
 
 # The frozen backbone used for every run below, pretrained as a clean clone's `python3 train.py` does
@@ -76,10 +60,20 @@ queue_b() {
   success runs/place-equivla-c4 --variant equivla --group-order 4
   success runs/place-equivla-c16 --variant equivla --group-order 16
 }
+# Table 1's second block: absolute control (seed 0; the demos are the same scenes, recorded as
+# absolute poses).  Run last, in two queues of about equal cost.
+abs_a() { success runs/place-abs-equivla-s0 --variant equivla --seed 0 --control absolute; }
+abs_b() {
+  success runs/place-abs-baseline-s0 --variant baseline --seed 0 --control absolute
+  success runs/place-abs-equiactor-s0 --variant equiactor --seed 0 --control absolute
+}
 case "${QUEUE:-both}" in
   a) queue_a ;;
   b) queue_b ;;
-  *) queue_a & queue_b & wait ;;
+  abs) abs_a & abs_b & wait ;;
+  abs-a) abs_a ;;
+  abs-b) abs_b ;;
+  *) { queue_a; abs_a; } & { queue_b; abs_b; } & wait ;;
 esac
 # cheap analyses over whatever finished
 result "$R/equivariance-place.json" equivariance --run runs/place-baseline-s0 --run runs/place-equiactor-s0 \
