@@ -116,6 +116,12 @@ def main():
         print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
               f"{train_time(runs[0])}, {train_time(runs[1])} |")
 
+    print("\n### 1c. Absolute control on `place` (seed 0, 50 episodes)\n")
+    print("| method | relative (seed 0, from table 1) | absolute | training loop wall time (absolute) |\n|---|---|---|---|")
+    for v, name in VARIANTS:
+        print(f"| {name} | {cell(success_of(d, f'place-{v}-s0'))} | {cell(success_of(d, f'place-abs-{v}-s0'))} | "
+              f"{train_time(f'place-abs-{v}-s0')} |")
+
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)")
     print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
