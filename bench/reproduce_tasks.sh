@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
-# RESULTS.md's "every task" block of Table 1: one multi-task policy per variant and seed, trained on
-# all four tasks (place, pick_place, stack, align; 100 demos each, relative control, gripper start
-# radius 0.10), 3000 steps, C_8, and evaluated with 50 episodes per task (seeds 1e6+).  The frozen
-# backbone is pretrained on the four tasks' demos plus 3000 gripper-anywhere scenes per task.
+# RESULTS.md's "every task" blocks of Table 1 (relative control, C_8, 100 demos per task, gripper
+# start radius 0.10, 50 evaluation episodes per task, seeds 1e6+).  The frozen backbone of both is
+# pretrained on the four tasks' demos plus 3000 gripper-anywhere scenes per task.
+#  1b: one four-task policy per variant (place, pick_place, stack, align), 3000 steps, seed 0.
+#  1d: one single-task policy per variant and task (pick_place, stack, align), 2000 steps, seed 0
+#      (the recipe of the `place` runs in table 1).
 #
-#   bash bench/reproduce_tasks.sh            # two queues side by side, one thread each (~2 h on 2 cores)
+#   bash bench/reproduce_tasks.sh            # two queues side by side, one thread each (~2.5 h on 2 cores)
 set -u
 cd "$(dirname "$0")/.."
-COMMON="--tasks all --steps 3000 --lr 6e-4 --eval-episodes 0 --backbone checkpoints/backbone-all.safetensors"
+BB="--lr 6e-4 --eval-episodes 0 --backbone checkpoints/backbone-all.safetensors"
+COMMON=""
 source bench/lib.sh
 
 # demos (train seeds 0-99) and held-out grounding sets (seeds 900000+), before forking
@@ -19,21 +22,21 @@ for t in ('place', 'pick_place', 'stack', 'align'):
         if not (pathlib.Path(d) / 'index.json').exists():
             print(collect(t, n, d, env_kwargs={'start_radius': 0.1}, progress=False, seed_start=s))
 "
-# the four-task backbone; its log has the held-out grounding error per task at step 0
+# the four-task backbone; its log has the held-out grounding error at step 0 (pooled over the tasks)
 [ -f checkpoints/backbone-all.safetensors ] || python3 -m models.pretrain \
   --data data/{place,pick_place,stack,align}-relative --eval-data data/{place,pick_place,stack,align}-heldout \
   --steps 2000 --seed 0 --threads 1 --out checkpoints/backbone-all.safetensors > runs/backbone-all.log 2>&1
 
-# two queues of equal cost (EquiVLA's step costs about two of the others')
+# four-task policies (seed 0) and single-task policies; two queues of about equal cost
+# (an EquiVLA step costs about 1.5-2 of the others')
+all() { success runs/all-$1-s0 --variant $1 --seed 0 --tasks all --steps 3000 $BB; }
+one() { success runs/$2-$1-s0 --variant $1 --seed 0 --tasks $2 --steps 2000 $BB; }
 queue_a() {
-  success runs/all-equivla-s0 --variant equivla --seed 0
-  success runs/all-baseline-s1 --variant baseline --seed 1
-  success runs/all-equiactor-s1 --variant equiactor --seed 1
+  all equivla; one equivla pick_place; one baseline stack; one equiactor stack; one equivla align
 }
 queue_b() {
-  success runs/all-baseline-s0 --variant baseline --seed 0
-  success runs/all-equiactor-s0 --variant equiactor --seed 0
-  success runs/all-equivla-s1 --variant equivla --seed 1
+  all baseline; all equiactor; one baseline pick_place; one equiactor pick_place; one equivla stack
+  one baseline align; one equiactor align
 }
 case "${QUEUE:-both}" in
   a) queue_a ;;
