@@ -2,11 +2,11 @@
 # RESULTS.md's "every task" blocks of Table 1 (relative control, C_8, 100 demos per task, gripper
 # start radius 0.10, 50 evaluation episodes per task, seeds 1e6+).  The frozen backbone of both is
 # pretrained on the four tasks' demos plus 3000 gripper-anywhere scenes per task.
-#  1b: one four-task policy per variant (place, pick_place, stack, align), 3000 steps, seed 0.
+#  1b: one four-task policy per variant and seed (place, pick_place, stack, align), 3000 steps.
 #  1d: one single-task policy per variant and task (pick_place, stack, align), 2000 steps, seed 0
 #      (the recipe of the `place` runs in table 1).
 #
-#   bash bench/reproduce_tasks.sh            # two queues side by side, one thread each (~2.5 h on 2 cores)
+#   bash bench/reproduce_tasks.sh            # two queues side by side, one thread each (~4 h on 2 cores)
 set -u
 cd "$(dirname "$0")/.."
 BB="--lr 6e-4 --eval-episodes 0 --backbone checkpoints/backbone-all.safetensors"
@@ -27,15 +27,15 @@ for t in ('place', 'pick_place', 'stack', 'align'):
   --data data/{place,pick_place,stack,align}-relative --eval-data data/{place,pick_place,stack,align}-heldout \
   --steps 2000 --seed 0 --threads 1 --out checkpoints/backbone-all.safetensors > runs/backbone-all.log 2>&1
 
-# four-task policies (seed 0) and single-task policies; two queues of about equal cost
+# four-task policies (seeds 0, 1), then single-task policies; two queues of about equal cost
 # (an EquiVLA step costs about 1.5-2 of the others')
-all() { success runs/all-$1-s0 --variant $1 --seed 0 --tasks all --steps 3000 $BB; }
+all() { success runs/all-$1-s$2 --variant $1 --seed $2 --tasks all --steps 3000 $BB; }
 one() { success runs/$2-$1-s0 --variant $1 --seed 0 --tasks $2 --steps 2000 $BB; }
 queue_a() {
-  all equivla; one equivla pick_place; one baseline stack; one equiactor stack; one equivla align
+  all equivla 0; all equivla 1; one equivla pick_place; one baseline stack; one equiactor stack; one equivla align
 }
 queue_b() {
-  all baseline; all equiactor; one baseline pick_place; one equiactor pick_place; one equivla stack
+  all baseline 0; all equiactor 0; all baseline 1; all equiactor 1; one baseline pick_place; one equiactor pick_place; one equivla stack
   one baseline align; one equiactor align
 }
 case "${QUEUE:-both}" in

@@ -603,4 +603,7 @@ def make_vec_env(task: str, num_envs: int, context: str = "spawn", **kwargs):
     import functools
     gid = task_spec(task).gym_id
     fns = [functools.partial(_make_env, gid, dict(kwargs)) for _ in range(num_envs)]
-    return gym.vector.AsyncVectorEnv(fns, context=context)
+    # shared_memory=False: gymnasium 1.4's shared-memory path returns every Text observation as
+    # "aaaa..." (max_length times the first character), so the instructions would be lost;
+    # without it the observations are pickled through the worker pipes (two 64 px images: cheap).
+    return gym.vector.AsyncVectorEnv(fns, context=context, shared_memory=False)

@@ -131,12 +131,24 @@ def test_time_limit_truncates():
 
 
 def test_async_vector_env():
+    """The vector env returns each worker's observation intact, the instruction string included
+    (gymnasium's shared-memory path once turned every instruction into "aaaa...")."""
     envs = sim.make_vec_env("pick_place", 2)
     try:
         obs, info = envs.reset(seed=[0, 1])
         assert obs["top"].shape == (2, 64, 64, 3) and len(obs["instruction"]) == 2
+        want = []
+        for s in (0, 1):
+            env = sim.TabletopEnv("pick_place")
+            o, _ = env.reset(seed=s)
+            want.append(o)
+            env.close()
+        assert list(obs["instruction"]) == [w["instruction"] for w in want]
+        assert all(i.startswith("put the ") for i in obs["instruction"])
+        np.testing.assert_array_equal(obs["top"][1], want[1]["top"])
         obs, r, te, tr, info = envs.step(np.zeros((2, 5), np.float32))
         assert obs["state"].shape == (2, 6)
+        assert list(obs["instruction"]) == [w["instruction"] for w in want]
     finally:
         envs.close()
 
