@@ -74,14 +74,21 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 @torch.no_grad()
 def rollout_task(policy, task: str, episodes: int, workers: int = 2, seed_base: int | None = None,
                  rotation: float = 0.0, env_kwargs: dict | None = None, n_action_steps: int | None = None,
-                 device="cpu", video_dir: str | None = None) -> dict:
+                 device="cpu", video_dir: str | None = None, instruction: str | None = None) -> dict:
     """Run ``episodes`` closed-loop episodes of ``task`` in an AsyncVectorEnv of ``workers`` envs.
 
     Episodes run in rounds of ``workers``: every env of a round is reset with its own
     evaluation seed (``seed_base + i``) and the scene rotated by ``rotation`` radians.
     The policy predicts an action chunk for all live envs at once and each env executes
     the first ``n_action_steps`` actions open loop before the next prediction.
+
+    ``instruction`` (a language ablation): when given, the policy sees this text instead of
+    every env's own instruction (the scenes, experts' goals and success checks are unchanged).
+    ``""`` tokenizes to the single ``<unk>`` token, exactly what the policies saw during the
+    gymnasium shared-memory bug (every instruction read back as ``"aaaa..."``).
     """
+    if instruction is not None and not isinstance(instruction, str):
+        raise TypeError(f"instruction must be a str or None, got {type(instruction).__name__}")
     import sim
     from sim.env import make_vec_env
 
@@ -105,7 +112,8 @@ def rollout_task(policy, task: str, episodes: int, workers: int = 2, seed_base: 
                     frames.setdefault(seeds[i], []).append(obs["top"][i].copy())
             while live.any():
                 batch = {"top": torch.from_numpy(obs["top"]).to(device), "wrist": torch.from_numpy(obs["wrist"]).to(device),
-                         "state": torch.from_numpy(obs["state"]).to(device), "instruction": list(obs["instruction"])}
+                         "state": torch.from_numpy(obs["state"]).to(device),
+                         "instruction": list(obs["instruction"]) if instruction is None else [instruction] * workers}
                 if policy.config.focus_oracle:  # diagnostic upper bound: the privileged true focus points
                     batch["focus_xy"] = torch.from_numpy(np.asarray(info["focus_xy"], np.float32)).to(device)
                 chunk = policy.predict_action_chunk(batch).float().cpu().numpy()  # (W, H, A)
@@ -132,7 +140,8 @@ def rollout_task(policy, task: str, episodes: int, workers: int = 2, seed_base: 
     k = int(sum(successes))
     return {"task": task, "episodes": episodes, "successes": k, "success_rate": k / max(episodes, 1),
             "ci95": wilson(k, episodes), "mean_length": float(np.mean(lengths)) if lengths else 0.0,
-            "rotation_deg": math.degrees(rotation), "seeds": [seeds_out[0], seeds_out[-1]] if seeds_out else []}
+            "rotation_deg": math.degrees(rotation), "seeds": [seeds_out[0], seeds_out[-1]] if seeds_out else [],
+            **({} if instruction is None else {"instruction_override": instruction})}
 
 
 def save_videos(frames: dict, out: Path):
@@ -146,10 +155,10 @@ def save_videos(frames: dict, out: Path):
 
 
 def evaluate_success(policy, tasks, episodes=50, workers=2, device="cpu", rotation=0.0, env_kwargs=None,
-                     n_action_steps=None, video_dir=None, seed_base=None) -> dict:
-    """Success rate per task (with Wilson 95% CI) and overall."""
-    res = {t: rollout_task(policy, t, episodes, workers, seed_base, rotation, env_kwargs, n_action_steps, device, video_dir)
-           for t in tasks}
+                     n_action_steps=None, video_dir=None, seed_base=None, instruction=None) -> dict:
+    """Success rate per task (with Wilson 95% CI) and overall (``instruction``: see :func:`rollout_task`)."""
+    res = {t: rollout_task(policy, t, episodes, workers, seed_base, rotation, env_kwargs, n_action_steps, device, video_dir,
+                           instruction) for t in tasks}
     k = sum(r["successes"] for r in res.values())
     n = sum(r["episodes"] for r in res.values())
     return {"tasks": res, "successes": k, "episodes": n, "success_rate": k / max(n, 1), "ci95": wilson(k, n)}
@@ -172,7 +181,7 @@ def cmd_success(a):
         pol = load_policy(run, a.device)
         out[run] = evaluate_success(pol, run_tasks(pol, a.tasks), a.episodes, a.workers, a.device,
                                     math.radians(a.rotation), env_kwargs=training_scene_kwargs(pol, narrow=False),
-                                    n_action_steps=a.n_action_steps, video_dir=a.video)
+                                    n_action_steps=a.n_action_steps, video_dir=a.video, instruction=a.instruction)
     if a.json:
         print(json.dumps({"command": "success", "results": out}))
         return
@@ -208,7 +217,8 @@ def cmd_rotation(a):
         tasks = run_tasks(pol, a.tasks)
         kw = training_scene_kwargs(pol)
         out[run] = {f"{ang:g}": evaluate_success(pol, tasks, a.episodes, a.workers, a.device, math.radians(ang),
-                                                  env_kwargs=kw, n_action_steps=a.n_action_steps)["success_rate"]
+                                                  env_kwargs=kw, n_action_steps=a.n_action_steps,
+                                                  instruction=a.instruction)["success_rate"]
                     for ang in a.angles}
     _print_angle_table("rotation", out, a)
 
@@ -364,12 +374,17 @@ def main(argv=None):
         p.add_argument("--json", action="store_true")
         return p
 
+    def instruction_flag(p):
+        p.add_argument("--instruction", default=None,
+                       help="language ablation: show the policy this text instead of each episode's instruction")
+
     p = common(sub.add_parser("success", help="success rate per task with a 95% CI"))
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rotation", type=float, default=0.0, help="whole-scene rotation in degrees")
     p.add_argument("--n-action-steps", type=int, default=None)
     p.add_argument("--video", default=None, help="directory for rollout GIFs")
+    instruction_flag(p)
     p.set_defaults(fn=cmd_success)
     for name, fn, default in (("rotation", cmd_rotation, [0, 45, 90, 135, 180, 225, 270, 315]),
                               ("orientation-shift", cmd_orientation_shift, None)):
@@ -379,6 +394,7 @@ def main(argv=None):
         p.add_argument("--workers", type=int, default=2)
         p.add_argument("--n-action-steps", type=int, default=None)
         p.add_argument("--plot", default=None)
+        instruction_flag(p)
         p.set_defaults(fn=fn)
     p = common(sub.add_parser("equivariance", help=cmd_equivariance.__doc__))
     p.add_argument("--observations", type=int, default=64)

@@ -152,3 +152,40 @@ def test_dataset_from_other_scenes_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="start_radius"):
         ensure_data(Config(data_dir=str(tmp_path), episodes=1, start_radius=0.1), ["place"])
     assert ensure_data(Config(data_dir=str(tmp_path), episodes=1, start_radius=0.0), ["place"])
+
+
+def test_instruction_override_replaces_what_the_policy_reads():
+    """eval.py's language ablation: the policy reads the override, the env keeps its own task;
+    "" and the shared-memory bug's "aaaa..." tokenize identically (one <unk>)."""
+    import types
+
+    import numpy as np
+    import torch
+
+    import eval as ev
+    from models.backbone import Tokenizer
+
+    class Recorder:
+        config = types.SimpleNamespace(n_action_steps=4, control="relative", focus_oracle=False)
+
+        def __init__(self):
+            self.seen = []
+
+        def predict_action_chunk(self, batch):
+            self.seen += list(batch["instruction"])
+            return torch.zeros(len(batch["instruction"]), 4, 5)  # (B, horizon, action dim)
+
+    pol = Recorder()
+    r = ev.rollout_task(pol, "place", episodes=1, workers=1, instruction=None)
+    real = set(pol.seen)
+    assert len(real) == 1 and "block" in next(iter(real)) and "instruction_override" not in r
+    pol.seen.clear()
+    r = ev.rollout_task(pol, "place", episodes=1, workers=1, instruction="")
+    assert set(pol.seen) == {""} and r["instruction_override"] == ""
+    assert r["mean_length"] > 0
+    with pytest.raises(TypeError, match="instruction must be a str"):
+        ev.rollout_task(pol, "place", episodes=1, workers=1, instruction=3)
+    tok = Tokenizer()
+    a, b = tok.encode(["a" * 120]), tok.encode([""])
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert np.asarray(a[1]).sum() == 1
