@@ -21,6 +21,9 @@ narrow() {
     result "$R/orientation-$(basename "$1").json" orientation-shift --run "$1" --episodes 10 --workers 1; }
 }
 
+# Table 1d, the language ablation: the seed-1 run evaluated with every instruction replaced by ""
+noinstr() { result "$R/success-$(basename "$1")-noinstr.json" success --run "$1" --episodes 50 --workers 1 --instruction ""; }
+
 # the demos are shared by both queues: create them before forking
 python3 -c "
 import sim
@@ -50,6 +53,8 @@ queue_a() {
   success runs/place-equiactor-s1 --variant equiactor --seed 1
   success runs/place-baseline-f0.1 --variant baseline --data-fraction 0.1
   success runs/place-baseline-f0.4 --variant baseline --data-fraction 0.4
+  noinstr runs/place-baseline-s1
+  noinstr runs/place-equiactor-s1
 }
 queue_b() {
   success runs/place-equivla-s0 --variant equivla --seed 0
@@ -59,6 +64,7 @@ queue_b() {
   success runs/place-equivla-f0.4 --variant equivla --data-fraction 0.4
   success runs/place-equivla-c4 --variant equivla --group-order 4
   success runs/place-equivla-c16 --variant equivla --group-order 16
+  noinstr runs/place-equivla-s1
 }
 # Table 1's second block: absolute control (seed 0; the demos are the same scenes, recorded as
 # absolute poses).  Run last, in two queues of about equal cost.

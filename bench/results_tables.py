@@ -122,6 +122,17 @@ def main():
         print(f"| {name} | {cell(success_of(d, f'place-{v}-s0'))} | {cell(success_of(d, f'place-abs-{v}-s0'))} | "
               f"{train_time(f'place-abs-{v}-s0')} |")
 
+    old = d / "v3-garbled"
+    print("\n### 1d. Language ablation on `place`: the policy reads an empty instruction "
+          "(50 episodes per seed)\n")
+    print("| method | correct instruction (s0, s1) | `--instruction ''` (s1) | during the shared-memory bug (s0, s1) |"
+          "\n|---|---|---|---|")
+    for v, name in VARIANTS:
+        ok = [success_of(d, f"place-{v}-s{i}") for i in (0, 1)]
+        bug = [success_of(old, f"place-{v}-s{i}") for i in (0, 1)]
+        print(f"| {name} | {cell(ok[0])}, {cell(ok[1])} | {cell(success_of(d, f'place-{v}-s1-noinstr'))} | "
+              f"{cell(bug[0])}, {cell(bug[1])} |")
+
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)")
     print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
