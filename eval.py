@@ -93,6 +93,8 @@ def rollout_task(policy, task: str, episodes: int, workers: int = 2, seed_base: 
     from sim.env import make_vec_env
 
     seed_base = sim.EVAL_SEED_BASE if seed_base is None else seed_base
+    if not isinstance(seed_base, (int, np.integer)) or seed_base < 0:
+        raise ValueError(f"seed_base must be a non-negative integer, got {seed_base!r}")
     n_exec = n_action_steps or policy.config.n_action_steps
     control = policy.config.control
     workers = max(1, min(workers, episodes))
@@ -181,7 +183,8 @@ def cmd_success(a):
         pol = load_policy(run, a.device)
         out[run] = evaluate_success(pol, run_tasks(pol, a.tasks), a.episodes, a.workers, a.device,
                                     math.radians(a.rotation), env_kwargs=training_scene_kwargs(pol, narrow=False),
-                                    n_action_steps=a.n_action_steps, video_dir=a.video, instruction=a.instruction)
+                                    n_action_steps=a.n_action_steps, video_dir=a.video, instruction=a.instruction,
+                                    seed_base=a.seed_base)
     if a.json:
         print(json.dumps({"command": "success", "results": out}))
         return
@@ -385,6 +388,8 @@ def main(argv=None):
     p.add_argument("--n-action-steps", type=int, default=None)
     p.add_argument("--video", default=None, help="directory for rollout GIFs")
     instruction_flag(p)
+    p.add_argument("--seed-base", type=int, default=None,
+                   help="first scene seed (default sim.EVAL_SEED_BASE; 0 replays the demonstrations' scenes, a diagnostic)")
     p.set_defaults(fn=cmd_success)
     for name, fn, default in (("rotation", cmd_rotation, [0, 45, 90, 135, 180, 225, 270, 315]),
                               ("orientation-shift", cmd_orientation_shift, None)):

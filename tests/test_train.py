@@ -183,6 +183,12 @@ def test_instruction_override_replaces_what_the_policy_reads():
     r = ev.rollout_task(pol, "place", episodes=1, workers=1, instruction="")
     assert set(pol.seen) == {""} and r["instruction_override"] == ""
     assert r["mean_length"] > 0
+    import sim
+    assert r["seeds"] == [sim.EVAL_SEED_BASE] * 2  # evaluation scenes by default
+    r = ev.rollout_task(pol, "place", episodes=1, workers=1, seed_base=0)  # --seed-base 0: a demo's scene
+    assert r["seeds"] == [0, 0]
+    with pytest.raises(ValueError, match="seed_base must be a non-negative integer"):
+        ev.rollout_task(pol, "place", episodes=1, workers=1, seed_base=-1)
     with pytest.raises(TypeError, match="instruction must be a str"):
         ev.rollout_task(pol, "place", episodes=1, workers=1, instruction=3)
     tok = Tokenizer()
