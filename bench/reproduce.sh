@@ -55,6 +55,8 @@ queue_a() {
   success runs/place-baseline-f0.4 --variant baseline --data-fraction 0.4
   noinstr runs/place-baseline-s1
   noinstr runs/place-equiactor-s1
+  # diagnostic for table 1d: the same run on the demonstrations' own scenes (seeds 0-49)
+  result "$R/success-place-equiactor-s1-demoscenes.json" success --run runs/place-equiactor-s1 --episodes 50 --workers 1 --seed-base 0
 }
 queue_b() {
   success runs/place-equivla-s0 --variant equivla --seed 0
