@@ -598,7 +598,8 @@ def _make_env(gym_id: str, kwargs: dict):
 def make_vec_env(task: str, num_envs: int, context: str = "spawn", **kwargs):
     """``gymnasium.vector.AsyncVectorEnv`` of ``num_envs`` copies of ``task`` (kwargs go to the
     env). Uses the ``spawn`` start method (safe with EGL contexts); observations are batched:
-    ``top`` (N, H, W, 3), ``state`` (N, 6), ``instruction`` a tuple of N str. Equivalent plain
+    ``top`` (N, H, W, 3), ``state`` (N, 6), ``instruction`` a tuple of N str.  No autoreset:
+    call ``reset`` after episodes end (an ended env keeps stepping its final scene). Equivalent plain
     gymnasium usage: ``gym.make("sim:EquiVLA/PickPlace-v0")`` imports ``sim`` in each worker."""
     import functools
     gid = task_spec(task).gym_id
@@ -606,4 +607,10 @@ def make_vec_env(task: str, num_envs: int, context: str = "spawn", **kwargs):
     # shared_memory=False: gymnasium 1.4's shared-memory path returns every Text observation as
     # "aaaa..." (max_length times the first character), so the instructions would be lost;
     # without it the observations are pickled through the worker pipes (two 64 px images: cheap).
-    return gym.vector.AsyncVectorEnv(fns, context=context, shared_memory=False)
+    # autoreset DISABLED: in gymnasium 1.4 an explicit reset() clears a worker's pending
+    # next-step autoreset only on the shared-memory path, so with shared_memory=False the first
+    # step() after reset(seed=...) of a worker whose previous episode had ended silently reset it
+    # again, unseeded (another scene, and the action dropped).  Callers reset explicitly (every
+    # evaluation round does); stepping an env past its end is harmless here (masked by callers).
+    return gym.vector.AsyncVectorEnv(fns, context=context, shared_memory=False,
+                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)

@@ -153,6 +153,31 @@ def test_async_vector_env():
         envs.close()
 
 
+def test_vector_env_reset_after_an_ended_episode_is_not_overridden():
+    """After an episode ends, reset(seed=s) then step(a) must be exactly a fresh env's reset(seed=s)
+    and step(a).  gymnasium 1.4's next-step autoreset (with shared_memory=False) instead reset the
+    worker again, unseeded, on that first step: every evaluation episode after a worker's first ran
+    on another scene with its first action dropped."""
+    envs = sim.make_vec_env("place", 1, max_steps=2)
+    a = np.array([[0.02, -0.01, -0.01, 0.05, 1.0]], np.float32)
+    try:
+        envs.reset(seed=[0])
+        for _ in range(2):
+            _, _, te, tr, _ = envs.step(a)
+        assert (te | tr)[0]  # the first episode has ended (time limit)
+        envs.reset(seed=[1])
+        obs, *_ = envs.step(a)
+        env = sim.TabletopEnv("place", max_steps=2)
+        env.reset(seed=1)
+        want, *_ = env.step(a[0])
+        env.close()
+        np.testing.assert_array_equal(obs["state"][0], want["state"])
+        np.testing.assert_array_equal(obs["top"][0], want["top"])
+        assert obs["instruction"][0] == want["instruction"]
+    finally:
+        envs.close()
+
+
 def test_narrow_distribution_options():
     env = sim.TabletopEnv("stack", sector=(0.0, math.pi), yaw_range=(0.0, 0.1))
     for s in range(5):
