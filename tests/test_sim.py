@@ -496,3 +496,32 @@ def test_place_gripper_teleports_and_checks_its_input():
     with pytest.raises(ValueError, match="yaw"):
         env.place_gripper([0.0, 0.0, 0.1], yaw=float("inf"))
     env.close()
+
+
+def test_evaluation_env_replays_demonstrations_exactly(tmp_path):
+    """Train/eval consistency, end to end: the vector env the evaluation uses, reset with a
+    demonstration's seed, shows the recorded first frame and instruction, and replaying the
+    recorded actions reproduces every recorded frame and succeeds, for consecutive episodes on
+    one worker (the two evaluation bugs of 2026-12-13/16 each break this)."""
+    from sim.collect import collect
+    from safetensors.numpy import load_file
+
+    out = tmp_path / "demos"
+    collect("place", 2, str(out), control="relative", env_kwargs={"start_radius": 0.1}, progress=False)
+    idx = json.loads((out / "index.json").read_text())
+    envs = sim.make_vec_env("place", 1, control="relative", **idx["env_kwargs"])
+    try:
+        for ep in idx["episodes"]:
+            d = load_file(str(out / ep["shard"]))
+            rows = np.nonzero(d["episode"] == ep["id"])[0]
+            obs, info = envs.reset(seed=[ep["seed"]])
+            assert obs["instruction"][0] == ep["instruction"]
+            success = False
+            for r in rows:
+                np.testing.assert_array_equal(obs["top"][0], d["top"][r])
+                np.testing.assert_array_equal(obs["state"][0], d["state"][r])
+                obs, _, te, tr, info = envs.step(d["actions_relative"][r][None])
+                success |= bool(np.asarray(info["success"])[0])
+            assert success and te[0]
+    finally:
+        envs.close()
