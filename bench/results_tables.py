@@ -123,20 +123,16 @@ def main():
               f"{train_time(f'place-abs-{v}-s0')} |")
 
     old = d / "v3-garbled"
-    print("\n### 1d. Language ablation on `place`: the policy reads an empty instruction "
-          "(50 episodes per seed)\n")
-    print("| method | correct instruction (s0, s1) | `--instruction ''` (s1) | during the shared-memory bug (s0, s1) "
-          "| correct instruction, the demonstrations' scenes (seeds 0-49, s1) |\n|---|---|---|---|---|")
+    print("\n### 1d. Language ablation on `place` (50 episodes each)\n")
+    print("| method | s1, correct instruction | s1, `--instruction ''` | s1, correct instruction, the demonstrations' "
+          "scenes (seeds 0-49) | bug era (old backbone; read an empty instruction): s0, s1 |\n|---|---|---|---|---|")
     for v, name in VARIANTS:
-        ok = [success_of(d, f"place-{v}-s{i}") for i in (0, 1)]
         bug = [success_of(old, f"place-{v}-s{i}") for i in (0, 1)]
-        print(f"| {name} | {cell(ok[0])}, {cell(ok[1])} | {cell(success_of(d, f'place-{v}-s1-noinstr'))} | "
-              f"{cell(bug[0])}, {cell(bug[1])} | {cell(success_of(d, f'place-{v}-s1-demoscenes'))} |")
+        print(f"| {name} | {cell(success_of(d, f'place-{v}-s1'))} | {cell(success_of(d, f'place-{v}-s1-noinstr'))} | "
+              f"{cell(success_of(d, f'place-{v}-s1-demoscenes'))} | {cell(bug[0])}, {cell(bug[1])} |")
 
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)")
-    angle_table(d, "rotation", "2b. Rotation generalisation, replicate: narrow runs retrained on a backbone "
-                "re-pretrained with the same recipe (10 episodes per angle)", suffix="-r2")
     print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
     j = load(d, "equivariance-place.json")
     if j:
