@@ -95,7 +95,9 @@ def vector_speed(steps: int, n: int) -> float:
     envs.step(rng.uniform(lo, hi, size=(n, len(lo))).astype(np.float32))  # warm up
     t = time.perf_counter()
     for _ in range(steps // n):
-        envs.step(rng.uniform(lo, hi, size=(n, len(lo))).astype(np.float32))
+        _, _, te, tr, _ = envs.step(rng.uniform(lo, hi, size=(n, len(lo))).astype(np.float32))
+        if (te | tr).any():  # make_vec_env does not autoreset: reset the ended envs, as single_speed does
+            envs.reset(options={"reset_mask": te | tr})
     dt = time.perf_counter() - t
     envs.close()
     return (steps // n) * n / dt

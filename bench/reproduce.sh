@@ -25,6 +25,7 @@ narrow() {
 noinstr() { result "$R/success-$(basename "$1")-noinstr.json" success --run "$1" --episodes 50 --workers 1 --instruction ""; }
 
 # the demos are shared by both queues: create them before forking
+t0=$SECONDS
 python3 -c "
 import sim
 from sim.collect import collect, narrow_kwargs
@@ -36,12 +37,14 @@ for d, kw, c in (('data/place-relative', {'start_radius': 0.1}, 'relative'),
     if not (pathlib.Path(d) / 'index.json').exists():
         print(collect('place', 100, d, control=c, env_kwargs=kw, progress=False))
 "
+stamp "collect $((SECONDS - t0)) s"
 
 # The frozen backbone used for every run below, pretrained as a clean clone's `python3 train.py` does
 # (train.py's ensure_backbone): the place demos plus 3000 single-frame scenes with the gripper
 # anywhere (sim.collect.scene_frames, seeds 500000+), heatmap grounding loss, 1000 steps, seed 0.
-[ -f checkpoints/backbone-scenes.safetensors ] || python3 -m models.pretrain --data data/place-relative \
-  --steps 1000 --seed 0 --out checkpoints/backbone-scenes.safetensors
+t0=$SECONDS
+[ -f checkpoints/backbone-scenes.safetensors ] || { python3 -m models.pretrain --data data/place-relative \
+  --steps 1000 --seed 0 --out checkpoints/backbone-scenes.safetensors && stamp "backbone $((SECONDS - t0)) s"; }
 
 # Queues in priority order: seed 0 of every variant and the rotation-generalisation runs first.
 queue_a() {

@@ -70,24 +70,31 @@ def cell(ks):
     return f"{k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def angle_table(d, kind, title, suffix=""):
-    rows = {v: load(d, f"{kind}-narrow-{v}{suffix}.json") for v, _ in VARIANTS}
+def angle_table(d, kind, title, episodes=10, away=()):
+    """Success per angle of ``{kind}-narrow-{variant}.json``, with the mean and the total count
+    (``episodes`` per angle, as ``bench/reproduce.sh`` runs them); with ``away`` given, also the
+    count over the angles not in ``away`` (the orientations away from the training range)."""
+    rows = {v: load(d, f"{kind}-narrow-{v}.json") for v, _ in VARIANTS}
     angles = next((list(next(iter(r["success_rate"].values())).keys()) for r in rows.values() if r), None)
     print(f"\n### {title}\n")
     if not angles:
         print("(not produced yet)")
         return
-    print("| method | " + " | ".join(f"{a} deg" for a in angles) + " | mean |")
-    print("|---|" + "---|" * (len(angles) + 1))
+    far = [a for a in angles if float(a) not in away]
+    extra = [f"successes away from {', '.join(f'{x:g}' for x in away)} deg"] if away else []
+    print("| " + " | ".join(["method"] + [f"{a} deg" for a in angles] + ["mean", "successes"] + extra) + " |")
+    print("|---|" + "---|" * (len(angles) + 2 + len(extra)))
     for v, name in VARIANTS:
         r = rows[v]
         if not r:
-            print(f"| {name} | " + " | ".join("-" for _ in angles) + " | - |")
+            print(f"| {name} | " + " | ".join("-" for _ in angles) + " | - | - |" + " - |" * len(extra))
             continue
         sr = next(iter(r["success_rate"].values()))
-        vals = [sr[a] for a in angles]
-        print(f"| {name} | " + " | ".join(f"{100 * x:.0f}%" for x in vals) + f" | {100 * sum(vals) / len(vals):.1f}% |")
-
+        k = {a: round(sr[a] * episodes) for a in angles}
+        far_cell = [f" {sum(k[a] for a in far)}/{episodes * len(far)} |"] if away else []
+        print(f"| {name} | " + " | ".join(f"{100 * sr[a]:.0f}%" for a in angles)
+              + f" | {100 * sum(sr.values()) / len(angles):.1f}% | {sum(k.values())}/{episodes * len(angles)} |"
+              + "".join(far_cell))
 
 
 def main():
@@ -132,7 +139,7 @@ def main():
               f"{cell(success_of(d, f'place-{v}-s1-demoscenes'))} | {cell(bug[0])}, {cell(bug[1])} |")
 
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
-                "success per whole-scene rotation, 10 episodes per angle)")
+                "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
     print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
     j = load(d, "equivariance-place.json")
     if j:

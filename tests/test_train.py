@@ -163,6 +163,7 @@ def test_instruction_override_replaces_what_the_policy_reads():
     import torch
 
     import eval as ev
+    import sim
     from models.backbone import Tokenizer
 
     class Recorder:
@@ -183,7 +184,6 @@ def test_instruction_override_replaces_what_the_policy_reads():
     r = ev.rollout_task(pol, "place", episodes=1, workers=1, instruction="")
     assert set(pol.seen) == {""} and r["instruction_override"] == ""
     assert r["mean_length"] > 0
-    import sim
     assert r["seeds"] == [sim.EVAL_SEED_BASE] * 2  # evaluation scenes by default
     r = ev.rollout_task(pol, "place", episodes=1, workers=1, seed_base=0)  # --seed-base 0: a demo's scene
     assert r["seeds"] == [0, 0]
