@@ -154,12 +154,13 @@ def main():
         print("(not produced yet)")
 
     print("\n### 4. Sample efficiency (fraction of the 100 demonstrations; 50 episodes)\n")
-    print("| method | 10% | 40% | 100% (seed 0) |\n|---|---|---|---|")
+    print("| method | 10% | 40% | 100% (seed 0) | training loop wall time (10%, 40%) |\n|---|---|---|---|---|")
     for v, name in VARIANTS:
         cells = [cell(success_of(d, f"place-{v}-f{f}")) for f in ("0.1", "0.4")] + [cell(success_of(d, f"place-{v}-s0"))]
         if cells[0] == cells[1] == "-":
             continue  # this variant has no sample-efficiency runs
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        times = ", ".join(train_time(f"place-{v}-f{f}") for f in ("0.1", "0.4"))
+        print(f"| {name} | " + " | ".join(cells) + f" | {times} |")
 
     print("\n### 5. Group order (EquiVLA; 50 episodes; training loop wall time)\n")
     print("| C_u | success | training loop |\n|---|---|---|")
