@@ -113,8 +113,10 @@ def main():
               f"{train_time(f'place-{v}-s0')}, {train_time(f'place-{v}-s1')} |")
 
     tasks = ("place", "pick_place", "stack", "align")
+    seeds = [i for i in (0, 1) if any(load(d, f"success-all-{v}-s{i}.json") for v, _ in VARIANTS)]
+    which = "the two seeds pooled" if len(seeds) == 2 else (f"seed {seeds[0]} only" if seeds else "no seed evaluated yet")
     print("\n### 1b. Every task: one four-task policy per variant and seed "
-          "(50 episodes per task and seed, the two seeds pooled; Wilson 95% CI)\n")
+          f"(50 episodes per task and seed, {which}; Wilson 95% CI)\n")
     print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | training loop wall time (s0, s1) |")
     print("|---|" + "---|" * (len(tasks) + 2))
     for v, name in VARIANTS:
