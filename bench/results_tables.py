@@ -62,6 +62,18 @@ def train_time(run):
     return f"{total:.0f} s" + (f" ({segments} segments, resumed)" if segments > 1 else "")
 
 
+def end_losses(run, last=10):
+    """(focus loss, flow loss) averaged over the last ``last`` rows of the run's metrics.jsonl
+    (the auxiliary focus loss: keypoints -> xy of the named object and its destination)."""
+    m = RUNS / run / "metrics.jsonl"
+    rows = [json.loads(x) for x in m.read_text().splitlines() if x.strip()] if m.exists() else []
+    if not rows or "focus_loss" not in rows[-1]:
+        return "-"
+    tail = rows[-last:]
+    return (f"{sum(r['focus_loss'] for r in tail) / len(tail):.5f} / {sum(r['loss'] for r in tail) / len(tail):.4f}"
+            f" (step {rows[-1]['step']})")
+
+
 def cell(ks):
     if ks is None:
         return "-"
@@ -124,6 +136,12 @@ def main():
         cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
         print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
               f"{train_time(runs[0])}, {train_time(runs[1])} |")
+
+    print("\nFocus loss / flow loss at the end of training (means of the last 10 logged values, "
+          "`metrics.jsonl`):\n")
+    print("| method | `place` s0 | `place` s1 | four tasks s0 |\n|---|---|---|---|")
+    for v, name in VARIANTS:
+        print(f"| {name} | {end_losses(f'place-{v}-s0')} | {end_losses(f'place-{v}-s1')} | {end_losses(f'all-{v}-s0')} |")
 
     print("\n### 1c. Absolute control on `place` (seed 0, 50 episodes)\n")
     print("| method | relative (seed 0, from table 1) | absolute | training loop wall time (absolute) |\n|---|---|---|---|")
