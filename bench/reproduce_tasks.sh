@@ -14,6 +14,7 @@ COMMON=""
 source bench/lib.sh
 
 # demos (train seeds 0-99) and held-out grounding sets (seeds 900000+), before forking
+t0=$SECONDS
 python3 -c "
 from sim.collect import collect
 import pathlib
@@ -22,10 +23,13 @@ for t in ('place', 'pick_place', 'stack', 'align'):
         if not (pathlib.Path(d) / 'index.json').exists():
             print(collect(t, n, d, env_kwargs={'start_radius': 0.1}, progress=False, seed_start=s))
 "
+stamp "collect (four tasks) $((SECONDS - t0)) s"
 # the four-task backbone; its log has the held-out grounding error at step 0 (pooled over the tasks)
-[ -f checkpoints/backbone-all.safetensors ] || python3 -m models.pretrain \
+t0=$SECONDS
+[ -f checkpoints/backbone-all.safetensors ] || { python3 -m models.pretrain \
   --data data/{place,pick_place,stack,align}-relative --eval-data data/{place,pick_place,stack,align}-heldout \
-  --steps 2000 --seed 0 --threads 1 --out checkpoints/backbone-all.safetensors > runs/backbone-all.log 2>&1
+  --steps 2000 --seed 0 --threads 1 --out checkpoints/backbone-all.safetensors > runs/backbone-all.log 2>&1 \
+  && stamp "backbone-all $((SECONDS - t0)) s"; }
 
 # four-task policies (seeds 0, 1), then single-task policies; two queues of about equal cost
 # (an EquiVLA step costs about 1.5-2 of the others')

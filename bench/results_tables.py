@@ -44,13 +44,17 @@ def pooled(parts):
 RUNS = Path("runs")
 
 
+def metrics_rows(run):
+    """The rows of ``RUNS/run/metrics.jsonl`` (one dict per logged step), [] if absent."""
+    m = RUNS / run / "metrics.jsonl"
+    return [json.loads(x) for x in m.read_text().splitlines() if x.strip()] if m.exists() else []
+
+
 def train_time(run):
     """Training-loop seconds from metrics.jsonl; a killed-and-resumed run restarts its clock,
-    so the segments are summed (marked with the number of segments)."""
-    m = RUNS / run / "metrics.jsonl"
-    if not m.exists():
-        return "-"
-    rows = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
+    so the segments are summed (marked with the number of segments).  A run without its final
+    ``model.safetensors`` is still training (or was stopped): its time is marked unfinished."""
+    rows = metrics_rows(run)
     if not rows:
         return "-"
     total, segments, last = 0.0, 1, 0.0
@@ -59,14 +63,16 @@ def train_time(run):
             total, segments = total + last, segments + 1
         last = r["time"]
     total += last
-    return f"{total:.0f} s" + (f" ({segments} segments, resumed)" if segments > 1 else "")
+    done = (RUNS / run / "model.safetensors").exists()
+    return (f"{total:.0f} s" + (f" ({segments} segments, resumed)" if segments > 1 else "")
+            + ("" if done else f" (unfinished, step {rows[-1]['step']})"))
 
 
 def end_losses(run, last=10):
-    """(focus loss, flow loss) averaged over the last ``last`` rows of the run's metrics.jsonl
-    (the auxiliary focus loss: keypoints -> xy of the named object and its destination)."""
-    m = RUNS / run / "metrics.jsonl"
-    rows = [json.loads(x) for x in m.read_text().splitlines() if x.strip()] if m.exists() else []
+    """"focus / flow (step N)": the auxiliary focus loss (keypoints -> xy of the named object
+    and its destination) and the flow-matching loss, averaged over the last ``last`` rows of the
+    run's metrics.jsonl; "-" if the run has no such log."""
+    rows = metrics_rows(run)
     if not rows or "focus_loss" not in rows[-1]:
         return "-"
     tail = rows[-last:]
