@@ -15,7 +15,8 @@ set -u
 cd "$(dirname "$0")/.."
 COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0"
 source bench/lib.sh   # train / result / success, resumable, timed into runs/reproduce-times.log
-narrow() {
+narrow() {  # done (not retrained) once both of its result files exist
+  [ -s "$R/rotation-$(basename "$1").json" ] && [ -s "$R/orientation-$(basename "$1").json" ] && return 0
   train "$@" --narrow && {
     result "$R/rotation-$(basename "$1").json" rotation --run "$1" --episodes 10 --workers 1
     result "$R/orientation-$(basename "$1").json" orientation-shift --run "$1" --episodes 10 --workers 1; }

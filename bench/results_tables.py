@@ -4,7 +4,7 @@
 
 Nothing here is typed in by hand: every cell comes from an ``eval.py ... --json`` output
 (success counts with Wilson 95% intervals, success per rotation angle, epsilon_eq), and the
-training wall time from the run's ``metrics.jsonl``.  Missing results print as "-".
+training wall time from the run's ``metrics.jsonl`` (or its copy in ``DIR/metrics/``).  Missing results print as "-".
 """
 import argparse
 import json
@@ -42,12 +42,24 @@ def pooled(parts):
 
 
 RUNS = Path("runs")
+ARCHIVE = Path("docs/results/metrics")
+
+
+def metrics_file(run):
+    """(path, finished) of a run's metrics log: ``RUNS/run/metrics.jsonl`` while the run is on
+    this machine (finished once its final ``model.safetensors`` exists), else the copy
+    ``bench/lib.sh`` archives in ``ARCHIVE/run.jsonl`` when a run finishes; (None, False) if neither."""
+    m = RUNS / run / "metrics.jsonl"
+    if m.exists():
+        return m, (RUNS / run / "model.safetensors").exists()
+    a = ARCHIVE / f"{run}.jsonl"
+    return (a, True) if a.exists() else (None, False)
 
 
 def metrics_rows(run):
-    """The rows of ``RUNS/run/metrics.jsonl`` (one dict per logged step), [] if absent."""
-    m = RUNS / run / "metrics.jsonl"
-    return [json.loads(x) for x in m.read_text().splitlines() if x.strip()] if m.exists() else []
+    """The rows of the run's metrics log (one dict per logged step), [] if absent."""
+    m, _ = metrics_file(run)
+    return [json.loads(x) for x in m.read_text().splitlines() if x.strip()] if m else []
 
 
 def train_time(run):
@@ -63,7 +75,7 @@ def train_time(run):
             total, segments = total + last, segments + 1
         last = r["time"]
     total += last
-    done = (RUNS / run / "model.safetensors").exists()
+    done = metrics_file(run)[1]
     return (f"{total:.0f} s" + (f" ({segments} segments, resumed)" if segments > 1 else "")
             + ("" if done else f" (unfinished, step {rows[-1]['step']})"))
 
@@ -120,8 +132,9 @@ def main():
     ap.add_argument("--dir", default="docs/results")
     ap.add_argument("--runs", default="runs", help="where the runs' metrics.jsonl live (runs/v1 for the first configuration)")
     a = ap.parse_args()
-    global RUNS
+    global RUNS, ARCHIVE
     d, RUNS = Path(a.dir), Path(a.runs)
+    ARCHIVE = d / "metrics"
 
     print("### 1. Success on `place` (50 evaluation episodes per seed; Wilson 95% CI)\n")
     print("| method | seed 0 | seed 1 | pooled | training loop wall time (s0, s1) |\n|---|---|---|---|---|")
