@@ -15,7 +15,8 @@ already points towards the object -- the "copycat" shortcut).
 
 For runs with the auxiliary focus head (``train.py --focus-aux``) it also reports the median
 error of the head's object/destination prediction, the gripper-object distance, and the
-distance from the object prediction to the gripper (medians, metres).
+distance from the object prediction to the gripper (medians, metres), and how far the
+predictions move when every frame gets another frame's instruction (language sensitivity).
 """
 import argparse
 import json
@@ -81,6 +82,20 @@ def main():
         focus = {"focus_err_object_m": float(err[:, 0].median()), "focus_err_destination_m": float(err[:, 1].median()),
                  "gripper_to_object_m": float(grip_obj.median()),
                  "object_prediction_to_gripper_m": float(err_to_grip.median())}
+        # language sensitivity: the same frames with another frame's instruction (rolled by n/2;
+        # only frames whose two instructions differ count).  A readout that finds the object the
+        # instruction names moves its prediction (the objects of a multi-block scene are several
+        # cm apart); one that ignores the instruction does not.
+        other = obs["instruction"][n // 2:] + obs["instruction"][:n // 2]
+        differ = torch.tensor([x != y for x, y in zip(obs["instruction"], other)])
+        if differ.any():
+            with torch.no_grad():
+                fs = pol.focus_head(pol.context(f, other, n)[4]).reshape(n, 2, 2) * FOCUS_SCALE
+            shift = (fs - fp).norm(dim=-1)[differ]
+            focus.update({"swapped_instruction_frames": int(differ.sum()),
+                          "focus_shift_swapped_object_m": float(shift[:, 0].median()),
+                          "focus_shift_swapped_destination_m": float(shift[:, 1].median()),
+                          "focus_err_object_swapped_m": float((fs - tf).norm(dim=-1)[differ][:, 0].median())})
     print(json.dumps({
         "run": a.run, "frames": n, "moving_frames": int(moving.sum()), **focus,
         "at_step": a.at_step,

@@ -92,6 +92,28 @@ def end_losses(run, last=10):
             f" (step {rows[-1]['step']})")
 
 
+def focus_table(d, tasks, seed=1):
+    """Open-loop focus diagnostic of the four-task runs (``focus-all-V-sS-TASK.json``, printed by
+    ``bench/diagnose_policy.py --data data/TASK-heldout``): median error of the focus head's
+    object prediction on held-out frames, and the median distance it moves when each frame gets
+    another frame's instruction (cm)."""
+    rows = {v: {t: load(d, f"focus-all-{v}-s{seed}-{t}.json") for t in tasks} for v, _ in VARIANTS}
+    if not any(j for r in rows.values() for j in r.values()):
+        return
+    print(f"\nWhere the focus head puts the named object (four-task runs, seed {seed}; 256 held-out frames per "
+          "task; medians in cm: error with the true instruction / shift when the instruction is swapped "
+          "for another frame's):\n")
+    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " |\n|---|" + "---|" * len(tasks))
+    for v, name in VARIANTS:
+        cells = []
+        for t in tasks:
+            j = rows[v][t]
+            cells.append("-" if not j else f"{100 * j['focus_err_object_m']:.1f} / "
+                         + (f"{100 * j['focus_shift_swapped_object_m']:.1f}" if "focus_shift_swapped_object_m" in j
+                            else "(one instruction)"))
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
 def cell(ks):
     if ks is None:
         return "-"
@@ -148,23 +170,28 @@ def main():
     which = "the two seeds pooled" if len(seeds) == 2 else (f"seed {seeds[0]} only" if seeds else "no seed evaluated yet")
     print("\n### 1b. Every task: one four-task policy per variant and seed "
           f"(50 episodes per task and seed, {which}; Wilson 95% CI)\n")
-    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | training loop wall time (s0, s1) |")
-    print("|---|" + "---|" * (len(tasks) + 2))
+    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | all tasks, s0 | all tasks, s1 "
+          "| training loop wall time (s0, s1) |")
+    print("|---|" + "---|" * (len(tasks) + 4))
     for v, name in VARIANTS:
         runs = [f"all-{v}-s{i}" for i in (0, 1)]
         cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
         print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
-              f"{train_time(runs[0])}, {train_time(runs[1])} |")
+              + " | ".join(cell(success_of(d, r)) for r in runs) + f" | {train_time(runs[0])}, {train_time(runs[1])} |")
 
     print("\nFocus loss / flow loss at the end of training (means of the last 10 logged values, "
           "`metrics.jsonl`):\n")
-    print("| method | `place` s0 | `place` s1 | four tasks s0 |\n|---|---|---|---|")
+    print("| method | `place` s0 | `place` s1 | four tasks s0 | four tasks s1 |\n|---|---|---|---|---|")
     for v, name in VARIANTS:
-        print(f"| {name} | {end_losses(f'place-{v}-s0')} | {end_losses(f'place-{v}-s1')} | {end_losses(f'all-{v}-s0')} |")
+        print(f"| {name} | {end_losses(f'place-{v}-s0')} | {end_losses(f'place-{v}-s1')} | "
+              f"{end_losses(f'all-{v}-s0')} | {end_losses(f'all-{v}-s1')} |")
+    focus_table(d, tasks)
 
     print("\n### 1c. Absolute control on `place` (seed 0, 50 episodes)\n")
-    print("| method | relative (seed 0, from table 1) | absolute | training loop wall time (absolute) |\n|---|---|---|---|")
-    for v, name in VARIANTS:
+    has_abs = any(load(d, f"success-place-abs-{v}-s0.json") for v, _ in VARIANTS)
+    print("| method | relative (seed 0, from table 1) | absolute | training loop wall time (absolute) |\n|---|---|---|---|"
+          if has_abs else "(not produced yet)")
+    for v, name in VARIANTS if has_abs else ():
         print(f"| {name} | {cell(success_of(d, f'place-{v}-s0'))} | {cell(success_of(d, f'place-abs-{v}-s0'))} | "
               f"{train_time(f'place-abs-{v}-s0')} |")
 
@@ -203,7 +230,8 @@ def main():
 
     print("\n### 5. Group order (EquiVLA; 50 episodes; training loop wall time)\n")
     print("| C_u | success | training loop |\n|---|---|---|")
-    for u, run in ((4, "place-equivla-c4"), (8, "place-equivla-s0"), (16, "place-equivla-c16")):
+    for u, run in ((4, "place-equivla-c4"), (8, "place-equivla-s0"), (16, "place-equivla-c16"),
+                   ("8, rerun with the C_16 run's backbone", "place-equivla-s0-rerun")):
         print(f"| C_{u} | {cell(success_of(d, run))} | {train_time(run)} |")
 
     angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
