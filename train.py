@@ -463,6 +463,10 @@ def main(argv=None):
         log(f"overall success rate: {res['success_rate']:.3f}")
     log(f"total wall time {time.time() - t_start:.0f}s")
     if ddp:
+        # every rank waits here for the writer (rank 0 saves and evaluates alone): a rank that tears
+        # its gloo group down while its peer is still busy can abort at exit ("terminate called
+        # without an active exception", seen once in CI on a loaded machine)
+        dist.barrier()
         dist.destroy_process_group()
 
 
