@@ -70,6 +70,8 @@ queue_b() {
   success runs/place-equivla-f0.4 --variant equivla --data-fraction 0.4
   success runs/place-equivla-c4 --variant equivla --group-order 4
   success runs/place-equivla-c16 --variant equivla --group-order 16
+  # table 5's C_8 reference on the backbone C_16 used (a fresh machine pretrains other weights)
+  success runs/place-equivla-s0-rerun --variant equivla --seed 0
   noinstr runs/place-equivla-s1
 }
 # Table 1's second block: absolute control (seed 0; the demos are the same scenes, recorded as

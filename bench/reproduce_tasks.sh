@@ -47,4 +47,14 @@ case "${QUEUE:-both}" in
   b) queue_b ;;
   *) queue_a & queue_b & wait ;;
 esac
+# the focus diagnostic under table 1b (seed 1): the focus head's error and its shift under a
+# swapped instruction, on each task's held-out demonstrations
+for v in baseline equiactor equivla; do
+  for t in place pick_place stack align; do
+    f="$R/focus-all-$v-s1-$t.json"
+    [ -s "$f" ] || [ ! -f "runs/all-$v-s1/model.safetensors" ] && continue
+    python3 bench/diagnose_policy.py --run runs/all-$v-s1 --data data/$t-heldout --frames 256 --samples 2 > "$f.tmp" \
+      && mv "$f.tmp" "$f"
+  done
+done
 echo "done: results in $R"
