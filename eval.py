@@ -27,143 +27,32 @@ import torch
 
 
 def load_policy(run: str | Path, device="cpu"):
-    """Rebuild a trained policy from a run directory (no pickle: JSON + safetensors)."""
-    from safetensors.torch import load_file
-
-    from models import build_policy
-    from models.backbone import Backbone
+    """The policy of a run directory (``RUN/policy``, or the latest checkpoint's of a run that
+    was stopped before its end) or of a policy directory itself -- always through
+    :func:`models.from_pretrained`, every file verified, nothing outside the directory read."""
+    import safeio
+    from models import from_pretrained
+    from models.training import latest_checkpoint
 
     run = Path(run)
-    cfg_path = run / "config.json"
-    weights = run / "model.safetensors"
-    if not cfg_path.exists():  # a run killed before the end: use its checkpoint
-        cfg_path, weights = run / "ckpt" / "state.json", run / "ckpt" / "model.safetensors"
-    if not cfg_path.exists() or not weights.exists():
-        raise SystemExit(f"{run} is not a training run directory (missing config.json/model.safetensors)")
-    meta = json.loads(cfg_path.read_text())
-    cfg, pc = meta["config"], meta.get("policy_config", {})
-    backbone = Backbone.load(cfg["backbone"])
-    backbone.freeze()
-    policy = build_policy(cfg["variant"], group_order=cfg["group_order"], control=cfg["control"], backbone=backbone,
-                          horizon=cfg["horizon"], fields=cfg["fields"], depth=cfg["depth"], heads=cfg["heads"],
-                          flow_steps=cfg["flow_steps"], n_action_steps=cfg["n_action_steps"],
-                          # runs from before these options were built without them
-                          context_pos=pc.get("context_pos", False), keypoints=pc.get("keypoints", 0),
-                          focus_aux=pc.get("focus_aux", False), focus_relative=pc.get("focus_relative", False),
-                          focus_oracle=pc.get("focus_oracle", False))
-    policy.load_state_dict(load_file(str(weights)))
-    policy.to(device).eval()
-    policy.run_config = cfg
-    return policy
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score 95% confidence interval of a success rate k/n."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
-# ----------------------------------------------------------------------------- rollouts
-
-
-@torch.no_grad()
-def rollout_task(policy, task: str, episodes: int, workers: int = 2, seed_base: int | None = None,
-                 rotation: float = 0.0, env_kwargs: dict | None = None, n_action_steps: int | None = None,
-                 device="cpu", video_dir: str | None = None, instruction: str | None = None) -> dict:
-    """Run ``episodes`` closed-loop episodes of ``task`` in an AsyncVectorEnv of ``workers`` envs.
-
-    Episodes run in rounds of ``workers``: every env of a round is reset with its own
-    evaluation seed (``seed_base + i``) and the scene rotated by ``rotation`` radians.
-    The policy predicts an action chunk for all live envs at once and each env executes
-    the first ``n_action_steps`` actions open loop before the next prediction.
-
-    ``instruction`` (a language ablation): when given, the policy sees this text instead of
-    every env's own instruction (the scenes, experts' goals and success checks are unchanged).
-    ``""`` tokenizes to the single ``<unk>`` token, exactly what the policies saw during the
-    gymnasium shared-memory bug (every instruction read back as ``"aaaa..."``).
-    """
-    if instruction is not None and not isinstance(instruction, str):
-        raise TypeError(f"instruction must be a str or None, got {type(instruction).__name__}")
-    import sim
-    from sim.env import make_vec_env
-
-    seed_base = sim.EVAL_SEED_BASE if seed_base is None else seed_base
-    if not isinstance(seed_base, (int, np.integer)) or seed_base < 0:
-        raise ValueError(f"seed_base must be a non-negative integer, got {seed_base!r}")
-    n_exec = n_action_steps or policy.config.n_action_steps
-    control = policy.config.control
-    workers = max(1, min(workers, episodes))
-    env = make_vec_env(task, workers, control=control, **(env_kwargs or {}))
-    successes, lengths, seeds_out, frames = [], [], [], {}
     try:
-        for start in range(0, episodes, workers):
-            n = min(workers, episodes - start)
-            seeds = [seed_base + start + i for i in range(workers)]
-            obs, info = env.reset(seed=seeds, options={"rotation": float(rotation)})
-            live = np.ones(workers, bool)
-            live[n:] = False
-            succ = np.zeros(workers, bool)
-            steps = np.zeros(workers, int)
-            if video_dir:
-                for i in range(n):
-                    frames.setdefault(seeds[i], []).append(obs["top"][i].copy())
-            while live.any():
-                batch = {"top": torch.from_numpy(obs["top"]).to(device), "wrist": torch.from_numpy(obs["wrist"]).to(device),
-                         "state": torch.from_numpy(obs["state"]).to(device),
-                         "instruction": list(obs["instruction"]) if instruction is None else [instruction] * workers}
-                if policy.config.focus_oracle:  # diagnostic upper bound: the privileged true focus points
-                    batch["focus_xy"] = torch.from_numpy(np.asarray(info["focus_xy"], np.float32)).to(device)
-                chunk = policy.predict_action_chunk(batch).float().cpu().numpy()  # (W, H, A)
-                for t in range(min(n_exec, chunk.shape[1])):
-                    act = chunk[:, t]
-                    act = np.clip(act, env.single_action_space.low, env.single_action_space.high)
-                    obs, _, term, trunc, info = env.step(act.astype(np.float32))
-                    if video_dir:
-                        for i in np.nonzero(live)[0]:
-                            frames[seeds[i]].append(obs["top"][i].copy())
-                    done = (term | trunc) & live
-                    succ |= np.asarray(info.get("success", np.zeros(workers, bool)), bool) & live
-                    steps += live
-                    live &= ~done
-                    if not live.any():
-                        break
-            successes += succ[:n].tolist()
-            lengths += steps[:n].tolist()
-            seeds_out += seeds[:n]
-    finally:
-        env.close()
-    if video_dir:
-        save_videos(frames, Path(video_dir) / task)
-    k = int(sum(successes))
-    return {"task": task, "episodes": episodes, "successes": k, "success_rate": k / max(episodes, 1),
-            "ci95": wilson(k, episodes), "mean_length": float(np.mean(lengths)) if lengths else 0.0,
-            "rotation_deg": math.degrees(rotation), "seeds": [seeds_out[0], seeds_out[-1]] if seeds_out else [],
-            **({} if instruction is None else {"instruction_override": instruction})}
-
-
-def save_videos(frames: dict, out: Path):
-    """Write each episode's top-camera frames as an animated GIF (Pillow, via matplotlib's dependency)."""
-    from PIL import Image
-
-    out.mkdir(parents=True, exist_ok=True)
-    for seed, fr in frames.items():
-        imgs = [Image.fromarray(f).resize((f.shape[1] * 3, f.shape[0] * 3), Image.NEAREST) for f in fr]
-        imgs[0].save(out / f"seed{seed}.gif", save_all=True, append_images=imgs[1:], duration=100, loop=0)
-
-
-def evaluate_success(policy, tasks, episodes=50, workers=2, device="cpu", rotation=0.0, env_kwargs=None,
-                     n_action_steps=None, video_dir=None, seed_base=None, instruction=None) -> dict:
-    """Success rate per task (with Wilson 95% CI) and overall (``instruction``: see :func:`rollout_task`)."""
-    res = {t: rollout_task(policy, t, episodes, workers, seed_base, rotation, env_kwargs, n_action_steps, device, video_dir,
-                           instruction) for t in tasks}
-    k = sum(r["successes"] for r in res.values())
-    n = sum(r["episodes"] for r in res.values())
-    return {"tasks": res, "successes": k, "episodes": n, "success_rate": k / max(n, 1), "ci95": wilson(k, n)}
+        if (run / "policy").is_dir():
+            d = run / "policy"
+        elif (run / "checkpoint").is_dir():
+            d = latest_checkpoint(run)
+            if d is None:
+                raise FileNotFoundError(f"{run / 'checkpoint'} holds no finished checkpoint")
+            d = d / "policy"
+        elif (run / "config.json").is_file() and (run / safeio.MANIFEST).is_file():
+            d = run
+        else:
+            raise FileNotFoundError(f"{run} is not a training run directory (no policy/ or checkpoint/) "
+                                    f"nor a policy directory")
+        pol = from_pretrained(d, device=device)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"cannot load the policy of {run}: {e}")
+    pol.run_config = pol.run_config.get("run", {})
+    return pol
 
 
 def run_tasks(policy, tasks_arg):
@@ -177,20 +66,32 @@ def run_tasks(policy, tasks_arg):
 # ----------------------------------------------------------------------------- subcommands
 
 
+def _evaluate(pol, a, tasks, rotation_deg: float, env_kwargs: dict) -> dict:
+    from sim.rollout import evaluate
+    import sim
+    seed_base = sim.EVAL_SEED_BASE if a.seed_base is None else a.seed_base
+    return evaluate(pol, tasks, a.episodes, seed=a.seed, seed_base=seed_base, workers=a.workers,
+                    rotation=math.radians(rotation_deg), env_kwargs=env_kwargs, n_action_steps=a.n_action_steps,
+                    device=a.device, record_frames=bool(getattr(a, "video", None)), instruction=a.instruction,
+                    progress=not a.json)
+
+
 def cmd_success(a):
+    """Success rate per task with Wilson 95% intervals, seeded (same command, same counts)."""
     out = {}
-    for run in a.run:
-        pol = load_policy(run, a.device)
-        out[run] = evaluate_success(pol, run_tasks(pol, a.tasks), a.episodes, a.workers, a.device,
-                                    math.radians(a.rotation), env_kwargs=training_scene_kwargs(pol, narrow=False),
-                                    n_action_steps=a.n_action_steps, video_dir=a.video, instruction=a.instruction,
-                                    seed_base=a.seed_base)
+    for run, pol in a.policies.items():
+        r = _evaluate(pol, a, run_tasks(pol, a.tasks), a.rotation, training_scene_kwargs(pol, narrow=False))
+        if a.video:
+            for t, x in r["tasks"].items():
+                save_videos(x.pop("frames"), Path(a.video) / t)
+        out[run] = r
     if a.json:
         print(json.dumps({"command": "success", "results": out}))
         return
     for run, r in out.items():
+        x0 = next(iter(r["tasks"].values()))
         print(f"{run}: overall {r['successes']}/{r['episodes']} = {r['success_rate']:.3f} "
-              f"(95% CI {r['ci95'][0]:.3f}-{r['ci95'][1]:.3f})")
+              f"(95% CI {r['ci95'][0]:.3f}-{r['ci95'][1]:.3f}); scene seeds {x0['seed_base']}.. , noise seed {a.seed}")
         for t, x in r["tasks"].items():
             print(f"  {t:<14} {x['successes']:>3}/{x['episodes']:<3} {x['success_rate']:.3f}  "
                   f"CI [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}]  mean length {x['mean_length']:.1f}")
@@ -198,16 +99,12 @@ def cmd_success(a):
 
 def training_scene_kwargs(pol, narrow: bool | None = None) -> dict:
     """Env kwargs that draw scenes from the run's training distribution: the narrow sector/yaw
-    range for ``--narrow`` runs (train.NARROW_SECTOR / NARROW_YAW), the full table otherwise
-    (``narrow=False`` forces the full table), with the run's gripper start disk (runs from
-    before ``--start-radius`` existed started at the centre: 0)."""
-    from sim.collect import narrow_kwargs
-    from train import NARROW_SECTOR, NARROW_YAW
+    range for ``--narrow`` runs, the full table otherwise (``narrow=False`` forces the full
+    table), with the run's gripper start disk -- all read from the run's saved config."""
+    from sim.env import scene_kwargs
     rc = pol.run_config
     narrow = bool(rc.get("narrow")) if narrow is None else narrow
-    kw = narrow_kwargs(NARROW_SECTOR, NARROW_YAW) if narrow else {}
-    kw["start_radius"] = float(rc.get("start_radius", 0.0))
-    return kw
+    return scene_kwargs(narrow, float(rc.get("start_radius", 0.0)))
 
 
 def cmd_rotation(a):
@@ -215,14 +112,10 @@ def cmd_rotation(a):
     drawn from the run's *training* distribution (narrow for ``--narrow`` runs) with evaluation
     seeds, then the whole scene is rotated by each angle."""
     out = {}
-    for run in a.run:
-        pol = load_policy(run, a.device)
+    for run, pol in a.policies.items():
         tasks = run_tasks(pol, a.tasks)
         kw = training_scene_kwargs(pol)
-        out[run] = {f"{ang:g}": evaluate_success(pol, tasks, a.episodes, a.workers, a.device, math.radians(ang),
-                                                  env_kwargs=kw, n_action_steps=a.n_action_steps,
-                                                  instruction=a.instruction)["success_rate"]
-                    for ang in a.angles}
+        out[run] = {f"{ang:g}": _evaluate(pol, a, tasks, ang, kw) for ang in a.angles}
     _print_angle_table("rotation", out, a)
 
 
@@ -239,7 +132,11 @@ def _print_angle_table(name, out, a):
         import matplotlib.pyplot as plt
         fig, ax = plt.subplots(figsize=(6, 4))
         for run, r in out.items():
-            ax.plot([float(k) for k in r], [100 * v for v in r.values()], marker="o", label=Path(run).name)
+            ang = [float(k) for k in r]
+            rate = np.array([100 * v["success_rate"] for v in r.values()])
+            lo = rate - np.array([100 * v["ci95"][0] for v in r.values()])
+            hi = np.array([100 * v["ci95"][1] for v in r.values()]) - rate
+            ax.errorbar(ang, rate, yerr=[lo, hi], marker="o", capsize=3, label=Path(run).name)
         ax.set_xlabel("scene rotation (degrees)")
         ax.set_ylabel("success rate (%)")
         ax.set_ylim(0, 100)
@@ -248,12 +145,13 @@ def _print_angle_table(name, out, a):
         fig.tight_layout()
         fig.savefig(a.plot, dpi=120)
     if a.json:
-        print(json.dumps({"command": name, "success_rate": out}))
+        print(json.dumps({"command": name, "success_rate": {run: {k: v["success_rate"] for k, v in r.items()}
+                                                             for run, r in out.items()}, "results": out}))
         return
     angles = list(next(iter(out.values())).keys())
     print(f"{'run':<28}" + "".join(f"{x:>7}" for x in angles))
     for run, r in out.items():
-        print(f"{Path(run).name:<28}" + "".join(f"{100 * v:>6.0f}%" for v in r.values()))
+        print(f"{Path(run).name:<28}" + "".join(f"{100 * v['success_rate']:>6.0f}%" for v in r.values()))
 
 
 def eval_observations(task_list, m: int, image_size=64, control="relative", seed_base=None):
@@ -289,8 +187,7 @@ def cmd_equivariance(a):
 
     out = {}
     obs = None
-    for run in a.run:
-        pol = load_policy(run, a.device)
+    for run, pol in a.policies.items():
         if obs is None:
             import sim
             obs = eval_observations(run_tasks(pol, a.tasks), a.observations, control=pol.config.control)
@@ -365,53 +262,109 @@ def cmd_latency(a):
               f"{r['ms_per_control_step']:>16.2f} {(r['ratio_vs_baseline'] or float('nan')):>11.2f}")
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def _positive(name):
+    def f(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {v}")
+        return v
+    return f
+
+
+def _nonneg(name):
+    def f(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {v}")
+        return v
+    return f
+
+
+def _finite(text):
+    v = float(text)
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number of degrees, got {text!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     def common(p, runs=True):
         if runs:
-            p.add_argument("--run", action="append", required=True, help="training run directory (repeatable)")
-        p.add_argument("--tasks", nargs="*", default=None)
-        p.add_argument("--device", default="cpu")
-        p.add_argument("--json", action="store_true")
+            p.add_argument("--run", action="append", required=True,
+                           help="training run directory (or policy directory); repeatable")
+        p.add_argument("--tasks", nargs="*", default=None, help="tasks to evaluate (default: the run's own)")
+        p.add_argument("--device", default="cpu", help="torch device")
+        p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
         return p
 
-    def instruction_flag(p):
+    def rollout_flags(p, episodes):
+        p.add_argument("--episodes", type=_positive("--episodes"), default=episodes, help="episodes per task (and angle)")
+        p.add_argument("--workers", type=_positive("--workers"), default=2, help="parallel environments")
+        p.add_argument("--n-action-steps", type=_positive("--n-action-steps"), default=None,
+                       help="actions executed per chunk (default: the policy's own)")
+        p.add_argument("--seed", type=_nonneg("--seed"), default=0,
+                       help="seed of the policy's flow noise (per episode: rng(seed, scene seed, call))")
+        p.add_argument("--seed-base", type=_nonneg("--seed-base"), default=None,
+                       help="first scene seed (default sim.EVAL_SEED_BASE; 0 replays the demonstrations' scenes, "
+                            "a diagnostic)")
         p.add_argument("--instruction", default=None,
                        help="language ablation: show the policy this text instead of each episode's instruction")
 
-    p = common(sub.add_parser("success", help="success rate per task with a 95% CI"))
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--rotation", type=float, default=0.0, help="whole-scene rotation in degrees")
-    p.add_argument("--n-action-steps", type=int, default=None)
-    p.add_argument("--video", default=None, help="directory for rollout GIFs")
-    instruction_flag(p)
-    p.add_argument("--seed-base", type=int, default=None,
-                   help="first scene seed (default sim.EVAL_SEED_BASE; 0 replays the demonstrations' scenes, a diagnostic)")
+    fmt = dict(formatter_class=_Help)
+    p = common(sub.add_parser("success", help="success rate per task with a 95%% Wilson interval", **fmt))
+    rollout_flags(p, 50)
+    p.add_argument("--rotation", type=_finite, default=0.0, help="whole-scene rotation in degrees")
+    p.add_argument("--video", default=None, help="directory for rollout GIFs (one per episode)")
     p.set_defaults(fn=cmd_success)
     for name, fn, default in (("rotation", cmd_rotation, [0, 45, 90, 135, 180, 225, 270, 315]),
                               ("orientation-shift", cmd_orientation_shift, None)):
-        p = common(sub.add_parser(name, help=fn.__doc__))
-        p.add_argument("--angles", type=float, nargs="*", default=default)
-        p.add_argument("--episodes", type=int, default=20)
-        p.add_argument("--workers", type=int, default=2)
-        p.add_argument("--n-action-steps", type=int, default=None)
-        p.add_argument("--plot", default=None)
-        instruction_flag(p)
+        p = common(sub.add_parser(name, help=fn.__doc__.split("\n")[0], **fmt))
+        p.add_argument("--angles", type=_finite, nargs="*", default=default, help="scene rotations in degrees")
+        rollout_flags(p, 20)
+        p.add_argument("--plot", default=None, help="write a success-vs-angle plot (PNG) here")
         p.set_defaults(fn=fn)
-    p = common(sub.add_parser("equivariance", help=cmd_equivariance.__doc__))
-    p.add_argument("--observations", type=int, default=64)
-    p.add_argument("--plot", default=None)
+    p = common(sub.add_parser("equivariance", help=cmd_equivariance.__doc__.split("\n")[0], **fmt))
+    p.add_argument("--observations", type=_positive("--observations"), default=64, help="evaluation observations")
+    p.add_argument("--plot", default=None, help="write the polar plot (PNG) here")
     p.set_defaults(fn=cmd_equivariance)
-    p = common(sub.add_parser("latency", help=cmd_latency.__doc__), runs=False)
-    p.add_argument("--orders", type=int, nargs="*", default=[4, 8, 16])
-    p.add_argument("--variants", nargs="*", default=["baseline", "equiactor", "equivla"])
-    p.add_argument("--rounds", type=int, default=20)
-    p.add_argument("--threads", type=int, default=2)
+    p = common(sub.add_parser("latency", help=cmd_latency.__doc__.split("\n")[0], **fmt), runs=False)
+    p.add_argument("--orders", type=_positive("--orders"), nargs="*", default=[4, 8, 16], help="group orders")
+    p.add_argument("--variants", nargs="*", default=["baseline", "equiactor", "equivla"],
+                   choices=["baseline", "equiactor", "equivla"], help="variants to time")
+    p.add_argument("--rounds", type=_positive("--rounds"), default=20, help="timed rounds (interleaved)")
+    p.add_argument("--threads", type=_positive("--threads"), default=2, help="torch threads")
     p.set_defaults(fn=cmd_latency)
+    return ap
+
+
+def main(argv=None):
+    ap = build_parser()
     a = ap.parse_args(argv)
+    import sim
+    for t in a.tasks or []:
+        try:
+            sim.task_spec(t)
+        except ValueError as e:
+            ap.error(f"--tasks: {e}")
+    # load (and verify) every run before any long work starts
+    a.policies = {run: load_policy(run, a.device) for run in getattr(a, "run", None) or []}
+    for run, pol in a.policies.items():
+        n = getattr(a, "n_action_steps", None)
+        if n is not None and n > pol.config.horizon:
+            ap.error(f"--n-action-steps {n} exceeds the horizon {pol.config.horizon} of {run}")
     a.fn(a)
 
 

@@ -4,14 +4,18 @@
     python train.py --variant baseline --steps 2000 --out runs/baseline
     torchrun --nproc_per_node=2 train.py --steps 500  # DDP (gloo on CPU, nccl on CUDA)
 
-Reading order: configuration -> distributed setup -> data (collected if missing) ->
-frozen backbone (pretrained if missing) -> per-frame feature cache -> model and
-optimizer -> checkpoint/resume -> the training loop -> a short evaluation.
+Reading order: configuration (one validated dataclass; the command line is generated from
+it) -> distributed setup -> data (collected if missing) -> frozen backbone (pretrained if
+missing) -> policy (or the latest checkpoint's) -> per-frame feature cache -> the training
+loop -> save -> a seeded evaluation.
 
-Checkpoints (``OUT/ckpt/``) are ``model.safetensors`` + ``optim.safetensors`` +
-``state.json`` (config, step, RNG seeds), written atomically (temp file + rename).
-Rerunning the same command, or ``--resume``, continues from the last checkpoint; a
-checkpoint of another variant, group order or architecture is refused.
+A run directory ``OUT`` holds ``config.json`` (the resolved config), ``policy/`` (the trained
+policy, ``models.save_pretrained``: everything needed to evaluate it, frozen backbone
+included), ``checkpoint/`` (the latest training state, atomic as a whole, see
+``models.training``), ``metrics.jsonl`` and ``eval.json``.  Rerunning the same command, or
+``--resume``, continues from the last checkpoint; a checkpoint of another architecture is
+refused.  A NaN/inf loss or gradient stops training with an error naming the step, before
+the step is taken, so no checkpoint ever holds non-finite weights.
 """
 from __future__ import annotations
 
@@ -29,86 +33,136 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
+
+from models import ACTION_REPS, Policy, PolicyConfig, validate_config
 
 # ----------------------------------------------------------------------------- config
 
 
+def opt(default, help: str):
+    """A config field with its help text (the command line is generated from these)."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class Config:
-    variant: str = "equivla"          # baseline | equiactor | equivla
-    group_order: int = 8              # u of C_u
-    tasks: str = "place"              # comma-separated task names, or "all" (place, pick_place, stack, align)
-    control: str = "relative"         # relative | absolute
-    data_fraction: float = 1.0        # fraction of demos per task (sample-efficiency runs)
-    episodes: int = 100               # demonstrations collected per task when missing
-    data_dir: str = "data"            # datasets live in DATA_DIR/<task>
-    backbone: str = "checkpoints/backbone-scenes.safetensors"  # frozen backbone (pretrained if missing)
-    pretrain_steps: int = 1000
-    pretrain_scenes: int = 3000       # extra single-frame scenes per task for pretraining (sim.collect.scene_frames)
-    cache_dir: str = "cache"          # frozen-backbone features, keyed by weights + data
-    steps: int = 2000
-    batch_size: int = 64
-    noise_samples: int = 2            # (noise, flow time) draws per observation; the context is shared
-    lr: float = 6e-4
-    weight_decay: float = 1e-4
-    warmup: int = 100
-    seed: int = 0
-    out: str = "runs/default"
-    resume: bool = False              # require a checkpoint in OUT (rerunning resumes anyway when one exists)
-    device: str = "cpu"
-    bf16: bool = False                # bf16 autocast (measured slower than fp32 for these small models on CPU)
-    ckpt_every: int = 250
-    log_every: int = 25
+    variant: str = opt("equivla", "policy variant: baseline | equiactor | equivla")
+    group_order: int = opt(8, "u of the rotation group C_u")
+    tasks: str = opt("place", "comma-separated task names, or 'all' (place, pick_place, stack, align)")
+    control: str = opt("relative", "action parameterisation: relative | absolute")
+    data_fraction: float = opt(1.0, "fraction of the demos of each task used (sample-efficiency runs), in (0, 1]")
+    episodes: int = opt(100, "demonstrations collected per task when missing")
+    data_dir: str = opt("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
+    backbone: str = opt("checkpoints/backbone-scenes.safetensors", "frozen backbone weights (pretrained there if missing)")
+    pretrain_steps: int = opt(1000, "backbone pretraining steps (when the backbone is missing)")
+    pretrain_scenes: int = opt(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
+    cache_dir: str = opt("cache", "frozen-backbone feature cache, keyed by weights + data")
+    steps: int = opt(2000, "training steps")
+    batch_size: int = opt(64, "global batch size (divided among DDP processes)")
+    noise_samples: int = opt(2, "(noise, flow time) draws per observation; the context is shared")
+    lr: float = opt(6e-4, "peak learning rate (AdamW, warmup then cosine)")
+    weight_decay: float = opt(1e-4, "AdamW weight decay")
+    warmup: int = opt(100, "linear warmup steps")
+    seed: int = opt(0, "seed of the batches, noise and initialisation")
+    out: str = opt("runs/default", "run directory: config.json, policy/, checkpoint/, metrics.jsonl, eval.json")
+    resume: bool = opt(False, "require a checkpoint in OUT (rerunning resumes anyway when one exists)")
+    device: str = opt("cpu", "torch device (cpu, cuda, cuda:1, ...)")
+    bf16: bool = opt(False, "bf16 autocast (measured slower than fp32 for these small models on CPU)")
+    ckpt_every: int = opt(250, "checkpoint every N steps (and at the end)")
+    log_every: int = opt(25, "log a metrics line every N steps")
     # model
-    horizon: int = 16
-    n_action_steps: int = 8
-    flow_steps: int = 8
-    fields: int = 16
-    depth: int = 4
-    heads: int = 4
-    keypoints: int = 8                # spatial-softmax keypoint channels (0 = none; see models.perceptor)
-    focus_aux: bool = True            # auxiliary loss: keypoints -> xy of the named object and destination
-    focus_weight: float = 1.0         # weight of that loss (models.policy.Policy.forward)
-    focus_relative: bool = True       # the action head also gets those two points minus the gripper xy
-    focus_oracle: bool = False        # diagnostic: use the TRUE points there (privileged; eval passes them too)
-    focus_near: float = 0.05          # metres: down-weight focus points the gripper is at (0 = off)
+    horizon: int = opt(16, "action chunk length H")
+    n_action_steps: int = opt(8, "actions executed per chunk before re-planning (1..horizon)")
+    flow_steps: int = opt(8, "Euler steps of the flow-matching sampler")
+    fields: int = opt(16, "regular fields (width / u) of the action head")
+    depth: int = opt(4, "action-head blocks")
+    heads: int = opt(4, "attention heads (must divide fields)")
+    keypoints: int = opt(8, "spatial-softmax keypoint channels (0 = none; see models.perceptor)")
+    focus_aux: bool = opt(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
+    focus_weight: float = opt(1.0, "weight of that loss (models.policy.Policy.forward)")
+    focus_relative: bool = opt(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
+    focus_oracle: bool = opt(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
+    focus_near: float = opt(0.05, "metres: down-weight focus points the gripper is at (0 = off)")
     # training-distribution restriction (rotation-generalisation experiment)
-    narrow: bool = False              # demos from a narrow scene distribution: objects in the half disk
-                                      # x > 0 (sector -90..90 deg) with yaws in -20..20 deg
-    start_radius: float = 0.10        # gripper starts above a random point of this disk (0 = table centre)
+    narrow: bool = opt(False, "demos from a narrow scene distribution: objects in the half disk x > 0 "
+                              "(sector -90..90 deg) with yaws in -20..20 deg")
+    start_radius: float = opt(0.10, "metres: the gripper starts above a random point of this disk (0 = table centre)")
     # evaluation at the end
-    eval_episodes: int = 20
-    eval_workers: int = 2
+    eval_episodes: int = opt(50, "seeded evaluation episodes per task at the end (0 = none)")
+    eval_workers: int = opt(2, "parallel environments of that evaluation")
+    eval_seed: int = opt(0, "seed of the evaluation's policy noise (scene seeds: sim.EVAL_SEED_BASE + i)")
+
+    def __post_init__(self):
+        validate_config(self, TRAIN_RULES)
+        import sim
+        names = list(sim.TASK_SPECS) if self.tasks == "all" else [t.strip() for t in self.tasks.split(",") if t.strip()]
+        if not names:
+            raise ValueError(f"tasks={self.tasks!r} names no task")
+        for t in names:
+            try:
+                sim.task_spec(t)
+            except ValueError as e:
+                raise ValueError(f"tasks={self.tasks!r}: {e}") from None
+        self.policy_config()  # every policy setting is validated here, before any long work
+
+    def task_list(self) -> list[str]:
+        import sim
+        names = list(sim.TASK_SPECS) if self.tasks == "all" else [t.strip() for t in self.tasks.split(",") if t.strip()]
+        return [sim.task_spec(t).name for t in names]  # short names, e.g. "pick_place"
+
+    def policy_config(self, backbone: dict | None = None) -> PolicyConfig:
+        """The :class:`models.PolicyConfig` this run builds (validated in its ``__post_init__``)."""
+        return PolicyConfig(variant=self.variant, group_order=self.group_order, control=self.control,
+                            horizon=self.horizon, fields=self.fields, depth=self.depth, heads=self.heads,
+                            flow_steps=self.flow_steps, n_action_steps=self.n_action_steps,
+                            action_rep=ACTION_REPS[self.control] if self.control in ACTION_REPS else "?",
+                            keypoints=self.keypoints, focus_aux=self.focus_aux, focus_relative=self.focus_relative,
+                            focus_oracle=self.focus_oracle, backbone=backbone or {})
+
+    def scene_kwargs(self, narrow: bool | None = None) -> dict:
+        """``TabletopEnv`` kwargs of the run's scenes (``sim.env.scene_kwargs``)."""
+        from sim.env import scene_kwargs
+        return scene_kwargs(self.narrow if narrow is None else narrow, self.start_radius)
 
 
-NARROW_SECTOR, NARROW_YAW = (-90.0, 90.0), (-20.0, 20.0)  # degrees, see Config.narrow
+TRAIN_RULES = {
+    "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)), "data_dir": ("str", None),
+    "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
+    "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
+    "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
+    "warmup": ("int", (0, None)), "seed": ("int", (0, 2**31 - 1)), "out": ("str", None), "resume": ("bool", None),
+    "device": ("str", None), "bf16": ("bool", None), "ckpt_every": ("int", (1, None)), "log_every": ("int", (1, None)),
+    "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "narrow": ("bool", None),
+    "start_radius": ("real", (0.0, 0.2)), "eval_episodes": ("int", (0, None)), "eval_workers": ("int", (1, 64)),
+    "eval_seed": ("int", (0, 2**31 - 1)),
+}
 ARCH_KEYS = ("variant", "group_order", "control", "horizon", "fields", "depth", "heads", "tasks")
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
 def parse_args(argv=None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    """The command line, generated from :class:`Config` (one flag per field, its help text and
+    default); any invalid value exits with a message naming the flag before any work starts."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
     for f in dataclasses.fields(Config):
         name = "--" + f.name.replace("_", "-")
+        help_ = f.metadata["help"].replace("%", "%%")
         if f.type in ("bool", bool):
-            p.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default)
+            p.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
         else:
             typ = {"int": int, "float": float, "str": str}.get(f.type, type(f.default))
-            p.add_argument(name, type=typ, default=f.default)
-    cfg = Config(**vars(p.parse_args(argv)))
-    if cfg.variant not in ("baseline", "equiactor", "equivla"):
-        p.error(f"--variant must be baseline, equiactor or equivla, got {cfg.variant!r}")
-    if cfg.control not in ("relative", "absolute"):
-        p.error(f"--control must be relative or absolute, got {cfg.control!r}")
-    if cfg.group_order < 1:
-        p.error(f"--group-order must be >= 1, got {cfg.group_order}")
-    if not 0 < cfg.data_fraction <= 1:
-        p.error(f"--data-fraction must be in (0, 1], got {cfg.data_fraction}")
-    if cfg.noise_samples < 1:
-        p.error(f"--noise-samples must be >= 1, got {cfg.noise_samples}")
-    if not 0 <= cfg.start_radius <= 0.2:
-        p.error(f"--start-radius must be in [0, 0.2] (the workspace disk), got {cfg.start_radius}")
-    return cfg
+            p.add_argument(name, type=typ, default=f.default, help=help_)
+    args = vars(p.parse_args(argv))
+    try:
+        return Config(**args)
+    except ValueError as e:
+        msg = str(e)
+        for f in dataclasses.fields(Config):  # name the flag as the user typed it
+            msg = msg.replace(f"{f.name}=", f"--{f.name.replace('_', '-')} ", 1) if msg.startswith(f.name + "=") else msg
+        p.error(msg)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -123,57 +177,7 @@ def log(*a):
         print(*a, flush=True)
 
 
-def atomic_save_safetensors(tensors: dict, path: Path, metadata: dict | None = None):
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(text: str, path: Path):
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def task_list(cfg: Config) -> list[str]:
-    import sim
-    names = list(sim.TASK_SPECS) if cfg.tasks == "all" else [t.strip() for t in cfg.tasks.split(",") if t.strip()]
-    try:
-        return [sim.task_spec(t).name for t in names]  # short names, e.g. "pick_place"
-    except ValueError as e:
-        raise SystemExit(str(e))
-
-
-class Progress:
-    """A minimal progress bar: step, loss, steps/s (stderr, main rank only)."""
-
-    def __init__(self, total: int, start: int):
-        self.total, self.start, self.t0 = total, start, time.time()
-
-    def update(self, step: int, loss: float):
-        if not is_main():
-            return
-        rate = (step - self.start) / max(time.time() - self.t0, 1e-9)
-        frac = step / max(self.total, 1)
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        sys.stderr.write(f"\r[{bar}] {step}/{self.total} loss {loss:.4f} {rate:.2f} steps/s")
-        sys.stderr.flush()
-
-    def close(self):
-        if is_main():
-            sys.stderr.write("\n")
-
-
 # ----------------------------------------------------------------------------- data
-
-
-def scene_kwargs(cfg: Config, narrow: bool | None = None) -> dict:
-    """``TabletopEnv`` kwargs of the run's scenes: the narrow sector/yaw range for ``--narrow``
-    runs, and the gripper's start disk."""
-    from sim.collect import narrow_kwargs
-    kw = narrow_kwargs(NARROW_SECTOR, NARROW_YAW) if (cfg.narrow if narrow is None else narrow) else {}
-    kw["start_radius"] = cfg.start_radius
-    return kw
 
 
 def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
@@ -182,7 +186,7 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     import sim
     from sim.collect import collect
 
-    kw = scene_kwargs(cfg)
+    kw = cfg.scene_kwargs()
     dirs = []
     for t in tasks:
         d = Path(cfg.data_dir) / f"{t}-{cfg.control}{'-narrow' if cfg.narrow else ''}"
@@ -196,7 +200,7 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
                 old.setdefault("start_radius", 0.0)  # datasets from before the option started at the centre
                 if old != kw:
                     raise SystemExit(f"dataset {d} was collected with scene settings {old}, this run asks for "
-                                     f"{kw}: delete the directory (or pass --data-dir elsewhere) to recollect")
+                                     f"{kw}: pass --data-dir elsewhere to collect a matching one")
             if have < cfg.episodes:
                 log(f"collecting {cfg.episodes} demos of {t} into {d} ...")
                 summary = collect(t, cfg.episodes, d, control=cfg.control, env_kwargs=kw)
@@ -206,18 +210,27 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     return dirs
 
 
+def data_digest(dirs) -> str:
+    """sha256 over the datasets' shard digests (recorded in checkpoints, keys the feature cache)."""
+    import sim
+    h = hashlib.sha256()
+    for d in dirs:
+        for s in sim.data.read_index(d)["shards"]:
+            h.update(s["sha256"].encode())
+    return h.hexdigest()
+
+
 def ensure_backbone(cfg: Config, dataset):
-    """Load the frozen backbone, pretraining it the first time on the demo frames plus
-    ``pretrain_scenes`` single-frame full-circle scenes per task with the gripper anywhere
-    (``sim.collect.scene_frames``, seeds 500000+), so that grounding finds the objects rather
-    than the gripper (the demos' gripper sits on the object in most frames)."""
+    """Load the frozen backbone (digest verified), pretraining it the first time on the demo
+    frames plus ``pretrain_scenes`` single-frame full-circle scenes per task with the gripper
+    anywhere (``sim.collect.scene_frames``, seeds 500000+), so that grounding finds the objects
+    rather than the gripper (the demos' gripper sits on the object in most frames)."""
     from models.backbone import Backbone
     from models.pretrain import pretrain_backbone, pretrain_frames
 
     path = Path(cfg.backbone)
     if is_main() and not path.exists():
         log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
-        path.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.time()
         frames = pretrain_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
         log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
@@ -225,45 +238,44 @@ def ensure_backbone(cfg: Config, dataset):
         bb.save(path)
     if dist.is_initialized():
         dist.barrier()
-    bb = Backbone.load(path)
-    bb.freeze()
-    return bb
+    try:
+        return Backbone.load(path).freeze()
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"cannot use the backbone {path}: {e}")
 
 
-def feature_cache(cfg: Config, policy, dataset, dirs) -> dict[str, torch.Tensor]:
+def feature_cache(cfg: Config, policy, dataset, digest: str) -> dict[str, torch.Tensor]:
     """Per-frame frozen-backbone features (policy.encode_frames), computed once.
 
     The cache file is keyed by the backbone's weight fingerprint, the datasets' shard
     checksums, the variant's feature kind and the group order, so it is recomputed
-    whenever any of them changes.
+    whenever any of them changes; it carries a content digest, verified on every read.
     """
-    import sim
+    import safeio
 
     h = hashlib.sha256()
     h.update(policy.backbone.fingerprint().encode())
-    for d in dirs:
-        for s in sim.data.read_index(d)["shards"]:
-            h.update(s["sha256"].encode())
+    h.update(digest.encode())
     kind = "fa" if cfg.variant == "equivla" else "plain"
     h.update(f"{kind}:{cfg.group_order if kind == 'fa' else 0}:{cfg.data_fraction}:{policy.config.mask_top}".encode())
     path = Path(cfg.cache_dir) / f"features-{h.hexdigest()[:20]}.safetensors"
     if is_main() and not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
+        from tqdm import tqdm
         t0 = time.time()
         out: dict[str, list] = {}
         n, bs = len(dataset.top), 128
-        for i in range(0, n, bs):
+        for i in tqdm(range(0, n, bs), desc="caching backbone features", unit="batch", file=sys.stderr):
             feats = policy.encode_frames(torch.from_numpy(dataset.top[i:i + bs]), torch.from_numpy(dataset.wrist[i:i + bs]))
             for k, v in feats.items():
                 out.setdefault(k, []).append(v.float().cpu())
-            if i // bs % 10 == 0:
-                sys.stderr.write(f"\rcaching backbone features {min(i + bs, n)}/{n}")
-        sys.stderr.write("\n")
-        atomic_save_safetensors({k: torch.cat(v) for k, v in out.items()}, path)
+        safeio.save_safetensors(path, {k: torch.cat(v) for k, v in out.items()})
         log(f"cached features of {n} frames in {time.time() - t0:.1f}s -> {path}")
     if dist.is_initialized():
         dist.barrier()
-    feats = load_file(str(path))
+    try:
+        feats, _ = safeio.load_safetensors(path)
+    except safeio.IntegrityError as e:
+        raise SystemExit(f"feature cache unusable: {e} (it is a cache: delete {path} to recompute it)")
     if len(next(iter(feats.values()))) != len(dataset.top):
         raise SystemExit(f"feature cache {path} does not match the dataset ({len(dataset.top)} frames); delete it")
     return feats
@@ -284,64 +296,42 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
     }
 
 
-# ----------------------------------------------------------------------------- checkpoints
+# ----------------------------------------------------------------------------- resume
 
 
-def checkpoint_dir(cfg: Config) -> Path:
-    return Path(cfg.out) / "ckpt"
+def resume_or_build(cfg: Config, dataset, digest: str, device):
+    """``(policy, optimizer state or None, step)``: the latest checkpoint of ``cfg.out`` when
+    there is one (its policy directory holds the frozen backbone, so a copied run directory
+    resumes with nothing else at hand), else a new policy on the run's backbone.  A checkpoint
+    of another architecture is refused, naming each difference."""
+    import safeio
+    from models.training import load_training_state
 
-
-def save_checkpoint(cfg: Config, model, opt, step: int):
-    if not is_main():
-        return
-    d = checkpoint_dir(cfg)
-    d.mkdir(parents=True, exist_ok=True)
-    atomic_save_safetensors(model.state_dict(), d / "model.safetensors")
-    flat, layout = {}, {}
-    for pi, st in opt.state_dict()["state"].items():
-        for k, v in st.items():
-            if torch.is_tensor(v):
-                flat[f"{pi}.{k}"] = v
-            else:
-                layout[f"{pi}.{k}"] = v
-    atomic_save_safetensors(flat, d / "optim.safetensors")
-    state = {"step": step, "config": dataclasses.asdict(cfg), "policy_config": dataclasses.asdict(model.config),
-             "optim_scalars": layout, "param_groups": opt.state_dict()["param_groups"]}
-    atomic_write_text(json.dumps(state, indent=1), d / "state.json")  # written last: marks completeness
-
-
-def load_checkpoint(cfg: Config, model, opt) -> int:
-    d = checkpoint_dir(cfg)
-    if not (d / "state.json").exists():
-        return 0
     try:
-        state = json.loads((d / "state.json").read_text())
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"checkpoint {d / 'state.json'} is corrupted ({e}); remove it or pick another --out")
-    old = state["config"]
+        got = load_training_state(cfg.out, device="cpu")
+    except (safeio.IntegrityError, ValueError) as e:
+        raise SystemExit(f"checkpoint of {cfg.out} is unusable: {e}")
+    if got is None:
+        if cfg.resume:
+            raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")
+        backbone = ensure_backbone(cfg, dataset)
+        policy = Policy(cfg.policy_config(backbone.config()), backbone)
+        policy.fit_normalizer(dataset.state, dataset.actions)
+        return policy, None, 0
+    policy, optim_state, state = got
+    old = policy.run_config.get("run", {})
     bad = [f"{k}: checkpoint has {old.get(k)!r}, this run asks for {getattr(cfg, k)!r}"
            for k in ARCH_KEYS if old.get(k) != getattr(cfg, k)]
-    now = json.loads(json.dumps(dataclasses.asdict(model.config)))  # compare in JSON form
-    saved = state.get("policy_config", {})
-    # both directions: a checkpoint from before an architecture option existed has no entry for it
-    bad += [f"policy {k}: checkpoint has {saved.get(k, '(absent)')!r}, this run builds {now.get(k, '(absent)')!r}"
-            for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+    now = dataclasses.asdict(cfg.policy_config(policy.config.backbone))
+    saved = dataclasses.asdict(policy.config)
+    bad += [f"policy {k}: checkpoint has {saved[k]!r}, this run builds {now[k]!r}" for k in now if saved[k] != now[k]]
     if bad:
-        raise SystemExit(f"refusing to resume from {d}: incompatible configuration\n  " + "\n  ".join(bad))
-    for name in ("model.safetensors", "optim.safetensors"):
-        if not (d / name).exists():
-            raise SystemExit(f"checkpoint {d} is incomplete: {name} is missing")
-    try:
-        model.load_state_dict(load_file(str(d / "model.safetensors")))
-        flat = load_file(str(d / "optim.safetensors"))
-    except Exception as e:  # safetensors raises on truncation/corruption
-        raise SystemExit(f"checkpoint {d} could not be read ({type(e).__name__}: {e})")
-    per: dict = {}
-    for key, v in list(flat.items()) + list(state["optim_scalars"].items()):
-        pi, k = key.split(".", 1)
-        per.setdefault(int(pi), {})[k] = v
-    opt.load_state_dict({"state": per, "param_groups": state["param_groups"]})
-    return int(state["step"])
+        raise SystemExit(f"refusing to resume from {Path(cfg.out) / 'checkpoint'}: incompatible configuration\n  "
+                         + "\n  ".join(bad))
+    if state.get("data_digest") not in (None, digest):
+        log(f"warning: the datasets differ from those this checkpoint was trained on (recollected?); "
+            f"continuing on the current ones")
+    return policy, optim_state, int(state["step"])
 
 
 # ----------------------------------------------------------------------------- main
@@ -349,6 +339,9 @@ def load_checkpoint(cfg: Config, model, opt) -> int:
 
 def main(argv=None):
     cfg = parse_args(argv)
+    import safeio
+    from models.training import NonFiniteError, check_finite_step, save_training_state
+
     t_start = time.time()
     ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
     if ddp:
@@ -362,42 +355,37 @@ def main(argv=None):
         rank, world = 0, 1
     if cfg.batch_size % world:
         raise SystemExit(f"--batch-size {cfg.batch_size} must be divisible by the number of processes {world}")
-    device = torch.device(cfg.device)
+    try:
+        device = torch.device(cfg.device)
+    except RuntimeError as e:
+        raise SystemExit(f"--device {cfg.device!r}: {e}")
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
+    run_cfg = dataclasses.asdict(cfg)
     if is_main():
         out.mkdir(parents=True, exist_ok=True)
+        safeio.write_json(out / "config.json", {"config": run_cfg})
+        log("config: " + json.dumps(run_cfg))
 
     # --- data
     import sim
-    tasks = task_list(cfg)
+    tasks = cfg.task_list()
     dirs = ensure_data(cfg, tasks)
     dataset = sim.data.DemoDataset([str(d) for d in dirs], horizon=cfg.horizon, control=cfg.control,
                                    data_fraction=cfg.data_fraction)
+    digest = data_digest(dirs)
     log(f"data: {dataset.num_episodes} episodes, {len(dataset)} samples from {', '.join(tasks)}")
 
-    # --- frozen backbone and the policy
-    from models import build_policy
-    backbone = ensure_backbone(cfg, dataset)
-    policy = build_policy(cfg.variant, group_order=cfg.group_order, control=cfg.control, backbone=backbone,
-                          horizon=cfg.horizon, fields=cfg.fields, depth=cfg.depth, heads=cfg.heads,
-                          flow_steps=cfg.flow_steps, n_action_steps=cfg.n_action_steps, keypoints=cfg.keypoints,
-                          focus_aux=cfg.focus_aux and cfg.keypoints > 0,
-                          focus_relative=cfg.focus_relative and cfg.focus_aux and cfg.keypoints > 0,
-                          focus_oracle=cfg.focus_oracle)
-    policy.fit_normalizer(dataset.state, dataset.actions)
-    feats = feature_cache(cfg, policy, dataset, dirs)
+    # --- the policy (new on the frozen backbone, or resumed with the checkpoint's backbone)
+    policy, optim_state, start = resume_or_build(cfg, dataset, digest, device)
+    feats = feature_cache(cfg, policy, dataset, digest)
     policy.to(device)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     log(f"policy {cfg.variant} C_{cfg.group_order}: {sum(p.numel() for p in trainable):,} trainable parameters")
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-    # --- resume
-    start = load_checkpoint(cfg, policy, opt)
-    if cfg.resume and start == 0:
-        raise SystemExit(f"--resume given but {checkpoint_dir(cfg)} holds no checkpoint")
-    if start:
-        log(f"resumed from {checkpoint_dir(cfg)} at step {start}")
+    if optim_state is not None:
+        opt.load_state_dict(optim_state)
+        log(f"resumed from {out / 'checkpoint'} at step {start}")
     model = torch.nn.parallel.DistributedDataParallel(policy) if ddp else policy
 
     def lr_at(step):
@@ -406,8 +394,9 @@ def main(argv=None):
         return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
 
     # --- loop
+    from tqdm import tqdm
     per_rank = cfg.batch_size // world
-    bar = Progress(cfg.steps, start)
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", file=sys.stderr, disable=not is_main())
     metrics = open(out / "metrics.jsonl", "a") if is_main() else None
     t0 = time.time()
     policy.train()
@@ -426,46 +415,52 @@ def main(argv=None):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+        try:  # a NaN/inf step is never taken and never checkpointed (every rank sees the same gnorm)
+            check_finite_step(step + 1, loss, gnorm)
+        except NonFiniteError as e:
+            bar.close()
+            raise SystemExit(str(e))
         opt.step()
         done = step + 1
+        bar.update(1)
         if done % cfg.log_every == 0 or done == cfg.steps:
             lval = loss.detach()
             if ddp:
                 dist.all_reduce(lval, op=dist.ReduceOp.AVG)
-            bar.update(done, float(lval))
+            bar.set_postfix(loss=f"{float(lval):.4f}")
             if metrics:
                 extra = {k: v for k, v in info.items() if k != "loss"}  # e.g. focus_loss (this rank)
                 metrics.write(json.dumps({"step": done, "loss": float(lval), "grad_norm": float(gnorm),
                                           "lr": lr_at(step), "time": round(time.time() - t0, 2), **extra}) + "\n")
                 metrics.flush()
-        if done % cfg.ckpt_every == 0 or done == cfg.steps:
-            save_checkpoint(cfg, policy, opt, done)
+        if (done % cfg.ckpt_every == 0 or done == cfg.steps) and is_main():
+            try:  # refuses non-finite weights: the previous checkpoint stays the latest
+                save_training_state(out, policy, opt, done, {"data_digest": digest}, run_cfg)
+            except (NonFiniteError, ValueError) as e:
+                raise SystemExit(f"checkpoint of step {done} not written: {e}")
     bar.close()
     train_seconds = time.time() - t0
     if metrics:
         metrics.close()
     if is_main():
-        atomic_save_safetensors(policy.state_dict(), out / "model.safetensors")
-        atomic_write_text(json.dumps({"config": dataclasses.asdict(cfg), "policy_config": dataclasses.asdict(policy.config)}, indent=1),
-                          out / "config.json")
-        log(f"trained {cfg.steps - start} steps in {train_seconds:.0f}s -> {out}")
+        policy.save_pretrained(out / "policy", extra={"run": run_cfg})
+        log(f"trained {cfg.steps - start} steps in {train_seconds:.0f}s -> {out / 'policy'}")
 
-    # --- short evaluation
+    # --- seeded evaluation on scenes no demonstration used
     if is_main() and cfg.eval_episodes > 0:
-        from eval import evaluate_success
+        from sim.rollout import evaluate
         policy.eval()
-        res = evaluate_success(policy, tasks, episodes=cfg.eval_episodes, workers=cfg.eval_workers,
-                               device=device, env_kwargs=scene_kwargs(cfg, narrow=False))
-        atomic_write_text(json.dumps(res, indent=1), out / "eval.json")
+        res = evaluate(policy, tasks, cfg.eval_episodes, seed=cfg.eval_seed, workers=cfg.eval_workers,
+                       device=device, env_kwargs=cfg.scene_kwargs(narrow=False), progress=True)
+        safeio.write_json(out / "eval.json", res, digest=False)
         for t, r in res["tasks"].items():
             log(f"success {t}: {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} "
-                f"(95% CI {r['ci95'][0]:.2f}-{r['ci95'][1]:.2f})")
-        log(f"overall success rate: {res['success_rate']:.3f}")
+                f"(95% CI {r['ci95'][0]:.2f}-{r['ci95'][1]:.2f}; scene seeds {r['seed_base']}.., noise seed {r['seed']})")
+        log(f"overall success rate: {res['success_rate']:.3f} ({res['successes']}/{res['episodes']})")
     log(f"total wall time {time.time() - t_start:.0f}s")
     if ddp:
         # every rank waits here for the writer (rank 0 saves and evaluates alone): a rank that tears
-        # its gloo group down while its peer is still busy can abort at exit ("terminate called
-        # without an active exception", seen once in CI on a loaded machine)
+        # its gloo group down while its peer is still busy can abort at exit
         dist.barrier()
         dist.destroy_process_group()
 

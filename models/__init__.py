@@ -12,7 +12,7 @@ from .baseline import BaselineDiT
 from .equivariance import epsilon_eq
 from .normalize import Normalizer
 from .perceptor import EquiPerceptor, EquivariantAdapter, act_tokens, frame_average
-from .policy import VARIANTS, Policy, PolicyConfig, build_policy, load_policy, save_policy
+from .policy import VARIANTS, Policy, PolicyConfig, build_policy, from_pretrained, save_pretrained, validate_config
 
 
 def pretrain_backbone(*args, **kwargs):
@@ -23,5 +23,6 @@ def pretrain_backbone(*args, **kwargs):
 
 __all__ = ["ACTION_REPS", "STATE_REP", "EquiActor", "Backbone", "FusionTransformer", "TinyViT", "Tokenizer",
            "BaselineDiT", "epsilon_eq", "Normalizer", "EquiPerceptor", "EquivariantAdapter", "act_tokens",
-           "frame_average", "VARIANTS", "Policy", "PolicyConfig", "build_policy", "load_policy", "save_policy",
+           "frame_average", "VARIANTS", "Policy", "PolicyConfig", "build_policy", "from_pretrained", "save_pretrained",
+           "validate_config",
            "pretrain_backbone"]

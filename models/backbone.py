@@ -45,7 +45,6 @@ import json
 import math
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import torch
@@ -282,58 +281,53 @@ class Backbone(nn.Module):
         return h.hexdigest()
 
     def save(self, path) -> None:
-        """Write ``path`` (safetensors weights) and ``path + '.json'`` (config), atomically."""
-        from safetensors.torch import save_file
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write ``path``: one safetensors file (weights, with the config in its metadata and a
+        content digest, :func:`safeio.save_safetensors`), written atomically."""
+        import safeio
         cfg = self.config()
         if cfg["vit_class"] != "TinyViT":
             cfg["note"] = "custom patch encoder: re-create it and pass Backbone(vit=...) before load_state_dict"
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        for target, writer in ((path, lambda p: save_file(tensors, p, metadata={"config": json.dumps(cfg)})),
-                               (Path(str(path) + ".json"), lambda p: Path(p).write_text(json.dumps(cfg, indent=1)))):
-            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name + ".", suffix=".tmp")
-            os.close(fd)
-            try:
-                writer(tmp)
-                os.replace(tmp, target)
-            except BaseException:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-                raise
+        safeio.save_safetensors(path, self.state_dict(), {"config": json.dumps(cfg)})
 
     @classmethod
     def load(cls, path, vit: nn.Module | None = None) -> "Backbone":
-        """Load a :meth:`save`-d backbone.  ``FileNotFoundError`` / ``ValueError`` name the problem."""
-        from safetensors import safe_open
-        from safetensors.torch import load_file
+        """Load a :meth:`save`-d backbone, verifying its digest.  ``FileNotFoundError`` (missing),
+        ``safeio.IntegrityError`` (corrupted, truncated, no digest) or ``ValueError`` (config)
+        name the file."""
+        import safeio
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"backbone weights not found: {path} (pretrain with `python -m models.pretrain`)")
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = f.metadata() or {}
-            tensors = load_file(str(path))
-        except Exception as e:  # safetensors raises its own error types
-            raise ValueError(f"backbone file {path} is corrupt or not a safetensors file: {e}") from e
-        cfg_text = meta.get("config")
-        side = Path(str(path) + ".json")
-        if cfg_text is None and side.is_file():
-            cfg_text = side.read_text()
-        if cfg_text is None:
-            raise ValueError(f"backbone file {path} has no config (metadata and {side.name} missing)")
-        try:
-            cfg = json.loads(cfg_text)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"backbone config of {path} is not valid JSON: {e}") from e
+        tensors, meta = safeio.load_safetensors(path)
+        return cls.from_state(tensors, meta.get("config"), str(path), vit=vit)
+
+    @classmethod
+    def from_config(cls, cfg: dict, vit: nn.Module | None = None, where: str = "config") -> "Backbone":
+        """An (untrained) backbone of the architecture :meth:`config` describes."""
         if vit is None:
             if cfg.get("vit_class") != "TinyViT" or not cfg.get("vit"):
-                raise ValueError(f"{path} holds a custom patch encoder ({cfg.get('vit_class')}); pass vit=...")
+                raise ValueError(f"{where} holds a custom patch encoder ({cfg.get('vit_class')}); pass vit=...")
             vit = TinyViT(**cfg["vit"])
-        bb = cls(vit=vit, dim=cfg["dim"], fusion_depth=cfg["fusion_depth"], heads=cfg["heads"],
-                 max_len=cfg["max_len"], wrist_grid=cfg["wrist_grid"])
+        try:
+            return cls(vit=vit, dim=cfg["dim"], fusion_depth=cfg["fusion_depth"], heads=cfg["heads"],
+                       max_len=cfg["max_len"], wrist_grid=cfg["wrist_grid"])
+        except KeyError as e:
+            raise ValueError(f"backbone config of {where} lacks {e}") from e
+
+    @classmethod
+    def from_state(cls, tensors: dict, cfg, where: str, vit: nn.Module | None = None) -> "Backbone":
+        """Build a backbone from its config (dict or JSON text) and load ``tensors`` into it;
+        errors name ``where`` (the file they came from)."""
+        if cfg is None:
+            raise ValueError(f"backbone file {where} has no config in its metadata")
+        if isinstance(cfg, str):
+            try:
+                cfg = json.loads(cfg)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"backbone config of {where} is not valid JSON: {e}") from e
+        bb = cls.from_config(cfg, vit=vit, where=where)
         try:
             bb.load_state_dict(tensors)
         except RuntimeError as e:
-            raise ValueError(f"backbone file {path} does not match its config: {e}") from e
+            raise ValueError(f"backbone file {where} does not match its config: {e}") from e
         return bb

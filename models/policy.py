@@ -49,7 +49,8 @@ from .normalize import Normalizer
 from .perceptor import (POSITION_REP, EquiPerceptor, RegularSpatialKeypoints, ResidualMLP, SpatialKeypoints,
                         frame_average, patch_position_features)
 
-__all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_policy", "load_policy"]
+__all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_pretrained", "from_pretrained",
+           "validate_config"]
 
 VARIANTS = ("baseline", "equiactor", "equivla")
 
@@ -85,6 +86,63 @@ class PolicyConfig:
     focus_relative: bool = False  # feed the focus head's prediction minus the gripper xy to the action head
     focus_oracle: bool = False    # diagnostic upper bound: feed the TRUE focus_xy (privileged) instead of the prediction
 
+    def __post_init__(self):
+        """Validate every field (a ``ValueError`` names the field, the value and what is allowed)."""
+        validate_config(self, POLICY_RULES)
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"n_action_steps={self.n_action_steps} must be <= horizon={self.horizon} "
+                             f"(a chunk has only horizon actions)")
+        if self.fields % self.heads:
+            raise ValueError(f"fields={self.fields} must be divisible by heads={self.heads} "
+                             f"(each attention head owns whole regular fields)")
+        if self.focus_oracle and not self.focus_relative:
+            raise ValueError("focus_oracle needs focus_relative (it replaces the prediction that feature uses)")
+        if self.focus_relative and not self.focus_aux:
+            raise ValueError("focus_relative needs focus_aux (it feeds the focus head's prediction)")
+        if self.focus_aux and not self.keypoints:
+            raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints)")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_config(cfg, rules: dict) -> None:
+    """Check a config dataclass against ``rules``: field -> ``(kind, allowed)`` with kind one of
+    ``"int"`` / ``"real"`` (``allowed`` = ``(lo, hi)``, inclusive, None = unbounded), ``"choice"``
+    (``allowed`` = tuple of values), ``"bool"``, ``"str"``.  Raises ``ValueError`` naming the field,
+    the value and what is allowed -- the one place every setting is validated."""
+    for name, (kind, allowed) in rules.items():
+        v = getattr(cfg, name)
+        if kind == "bool":
+            ok, what = isinstance(v, bool), "true or false"
+        elif kind == "choice":
+            ok, what = v in allowed, "one of " + ", ".join(map(repr, allowed))
+        elif kind == "str":
+            ok, what = isinstance(v, str) and bool(v), "a non-empty string"
+        else:
+            lo, hi = allowed
+            ok = (_is_int(v) if kind == "int" else _is_real(v)) and (lo is None or v >= lo) and (hi is None or v <= hi)
+            what = ("an integer" if kind == "int" else "a finite number") + (
+                f" >= {lo}" if hi is None else f" <= {hi}" if lo is None else f" in [{lo}, {hi}]")
+        if not ok:
+            raise ValueError(f"{name}={v!r} is not allowed: expected {what}")
+
+
+POLICY_RULES = {
+    "variant": ("choice", VARIANTS), "group_order": ("int", (1, 64)), "control": ("choice", ("relative", "absolute")),
+    "horizon": ("int", (1, 256)), "fields": ("int", (1, None)), "depth": ("int", (1, None)), "heads": ("int", (1, None)),
+    "flow_steps": ("int", (1, 1000)), "n_action_steps": ("int", (1, 256)), "state_rep": ("str", None),
+    "action_rep": ("str", None), "cond_dim": ("int", (1, None)), "inv_dim": ("int", (0, None)), "mask_top": ("bool", None),
+    "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
+    "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
+    "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
+}
+
 
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
     """uint8 (B, H, W, 3) or float (B, 3, H, W) in [0, 1] -> float32 (B, 3, H, W)."""
@@ -111,6 +169,23 @@ def _to_float_images(x, size: int, name: str) -> torch.Tensor:
     return x
 
 
+def _fit_array(x, name: str, dim: int, rep, ndims) -> torch.Tensor:
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"fit_normalizer: {name} must be a numpy array or torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise ValueError(f"fit_normalizer: {name} must be floating point, got dtype {x.dtype}")
+    want = " or ".join(("(N, " + "T, " * (k - 2) + f"{dim})") for k in ndims)
+    if x.ndim not in ndims or x.shape[-1] != dim:
+        raise ValueError(f"fit_normalizer: {name} must be {want} for rep {rep}, got shape {tuple(x.shape)}")
+    if x.numel() == 0:
+        raise ValueError(f"fit_normalizer: {name} is empty")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"fit_normalizer: {name} contains NaN or inf")
+    return x
+
+
 def _tensor(x, name, dtype=torch.float32):
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(np.asarray(x))
@@ -127,11 +202,9 @@ class Policy(nn.Module):
 
     def __init__(self, config: PolicyConfig, backbone: Backbone):
         super().__init__()
+        if not isinstance(config, PolicyConfig):
+            raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
         c = self.config = config
-        if c.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {c.variant!r}; expected one of {VARIANTS}")
-        if c.control not in ACTION_REPS:
-            raise ValueError(f"control must be one of {sorted(ACTION_REPS)}, got {c.control!r}")
         self.variant, self.u = c.variant, int(c.group_order)
         self.backbone = backbone.freeze()
         self.state_rep, self.action_rep = Rep(c.state_rep, self.u), Rep(c.action_rep, self.u)
@@ -141,17 +214,9 @@ class Policy(nn.Module):
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
         K, n = int(c.keypoints), backbone.grid
-        if K < 0:
-            raise ValueError(f"keypoints must be >= 0, got {K}")
         # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
         # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
         # as their tokens are)
-        if c.focus_oracle and not c.focus_relative:
-            raise ValueError("focus_oracle needs focus_relative (it replaces the prediction that feature uses)")
-        if c.focus_relative and not c.focus_aux:
-            raise ValueError("focus_relative needs focus_aux (it feeds the focus head's prediction)")
-        if c.focus_aux and not K:
-            raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints)")
         self.keypoint_rep = Rep((f"{2 * K}xreg" if c.variant == "equivla" else f"{K}xR1"), self.u) if K else None
         # what the action head's state token receives: the keypoints, and with focus_relative the
         # two predicted focus points relative to the gripper (2 more rho_1 vectors)
@@ -424,10 +489,30 @@ class Policy(nn.Module):
 
     # ------------------------------------------------------------------ normalisation and symmetry
     def fit_normalizer(self, states, actions):
-        """Fit the state/action normalisers (buffers) from dataset arrays ``(N, S)``, ``(N, A)``."""
-        self.state_norm.fit(_tensor(states, "states").reshape(-1, self.state_dim))
-        self.action_norm.fit(_tensor(actions, "actions").reshape(-1, self.action_dim))
+        """Fit the state/action normalisers (buffers) from dataset arrays: ``states``
+        ``(N, state_dim)`` and ``actions`` ``(N, action_dim)`` or ``(N, T, action_dim)``, float,
+        finite, N >= 1.  Any other layout raises ``ValueError`` naming the array (a wrong layout
+        would otherwise be reshaped into wrong statistics silently)."""
+        s = _fit_array(states, "states", self.state_dim, self.state_rep, (2,))
+        a = _fit_array(actions, "actions", self.action_dim, self.action_rep, (2, 3))
+        self.state_norm.fit(s.reshape(-1, self.state_dim))
+        self.action_norm.fit(a.reshape(-1, self.action_dim))
         return self
+
+    # ------------------------------------------------------------------ the rollout protocol (sim.rollout)
+    @property
+    def chunk_shape(self) -> tuple[int, int]:
+        """``(horizon, action_dim)``: the shape of one predicted chunk (and of its noise)."""
+        return (self.config.horizon, self.action_dim)
+
+    @property
+    def n_action_steps(self) -> int:
+        return self.config.n_action_steps
+
+    @property
+    def privileged_keys(self) -> tuple[str, ...]:
+        """Simulator ``info`` keys a rollout must pass in the batch (only the oracle diagnostic)."""
+        return ("focus_xy",) if self.config.focus_oracle else ()
 
     def rotate_observation(self, obs: dict, g: int) -> dict:
         """``g . o``: top image rotated by g (exact rot90 for multiples of 90 degrees), state by
@@ -463,7 +548,7 @@ def build_policy(variant: str = "equivla", group_order: int = 8, control: str = 
     go to :class:`PolicyConfig` (``cond_dim``, ``inv_dim``, ``mask_top``, ``fa_subset``, ...);
     ``backbone_kwargs`` configures the default random backbone.
 
-    >>> p = build_policy("equiactor", 4, fields=2, depth=1, heads=1, horizon=4,
+    >>> p = build_policy("equiactor", 4, fields=2, depth=1, heads=1, horizon=4, n_action_steps=4,
     ...                  backbone_kwargs=dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2))
     >>> p.variant, p.u, p.config.action_rep
     ('equiactor', 4, '1xR1 + 3x0')
@@ -484,41 +569,99 @@ def build_policy(variant: str = "equivla", group_order: int = 8, control: str = 
     return Policy(cfg, backbone)
 
 
-def save_policy(policy: Policy, path) -> None:
-    """``path`` (safetensors: all weights incl. the frozen backbone and normaliser buffers) with
-    the config in its metadata; written atomically."""
-    from safetensors.torch import save_file
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
+CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
+POLICY_FORMAT = "equivla-policy"
+
+
+def _check_finite_state(sd: dict, where: str) -> None:
+    bad = [k for k, v in sd.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise ValueError(f"{where}: non-finite values in {', '.join(bad[:5])}" + (" ..." if len(bad) > 5 else ""))
+
+
+def save_pretrained(policy: Policy, directory, extra: dict | None = None) -> Path:
+    """Write a policy directory (the one run format, as in Hugging Face / LeRobot):
+
+    * ``config.json`` -- ``{"format", "policy": PolicyConfig (incl. the backbone's config), **extra}``;
+    * ``model.safetensors`` -- every weight incl. the frozen backbone and the normaliser statistics;
+    * ``manifest.json`` -- both files' sizes and sha256 (:func:`safeio.write_manifest`), written last.
+
+    The directory is written as a whole: into a temporary sibling that is renamed into place
+    (an existing policy directory is replaced only after the new one is complete).  Tensors
+    that are not finite are refused (``ValueError``): a checkpoint is never poisoned.
+    ``extra`` (JSON-serialisable, e.g. the run's training config under ``"run"``) is stored
+    verbatim and comes back as ``policy.run_config`` from :func:`from_pretrained`.
+    """
+    import shutil
+
+    import safeio
+    directory = Path(directory)
+    sd = policy.state_dict()
+    _check_finite_state(sd, f"save_pretrained({directory})")
+    if not policy.action_norm.fitted or not policy.state_norm.fitted:
+        raise ValueError("save_pretrained: the normaliser is not fitted (call fit_normalizer first)")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".tmp"))
     try:
-        save_file(tensors, tmp, metadata={"config": json.dumps(dataclasses.asdict(policy.config))})
-        os.replace(tmp, path)
+        safeio.save_safetensors(tmp / WEIGHTS_FILE, sd, {"format": POLICY_FORMAT})
+        safeio.write_json(tmp / CONFIG_FILE, {"format": POLICY_FORMAT, "policy": dataclasses.asdict(policy.config),
+                                             **(extra or {})})
+        safeio.write_manifest(tmp, [CONFIG_FILE, WEIGHTS_FILE], {"format": POLICY_FORMAT})
+        old = None
+        if directory.exists():
+            if not (directory / safeio.MANIFEST).is_file() or not (directory / CONFIG_FILE).is_file():
+                raise FileExistsError(f"save_pretrained: {directory} exists and is not a policy directory; "
+                                      f"refusing to replace it")
+            old = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".old"))
+            os.rmdir(old)
+            os.rename(directory, old)
+        os.rename(tmp, directory)
+        if old is not None:  # the previous policy directory: files this function wrote
+            for name in (CONFIG_FILE, WEIGHTS_FILE, safeio.MANIFEST):
+                (old / name).unlink(missing_ok=True)
+            old.rmdir()
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp.exists():
+            shutil.rmtree(tmp)
         raise
+    return directory
 
 
-def load_policy(path) -> Policy:
-    """Inverse of :func:`save_policy` (default TinyViT backbones only)."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"policy checkpoint not found: {path}")
+def from_pretrained(directory, device="cpu") -> Policy:
+    """Read a :func:`save_pretrained` directory: every file verified against the manifest,
+    the policy rebuilt from ``config.json`` alone (nothing else on disk is needed), weights
+    loaded strictly, normaliser statistics checked (fitted, finite, non-zero scales).
+    Errors name the directory and the file (``safeio.IntegrityError``, ``ValueError``)."""
+    import safeio
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"policy directory not found: {directory}")
+    safeio.read_manifest(directory)
+    meta = safeio.read_json(directory / CONFIG_FILE, verify=True)
+    if meta.get("format") != POLICY_FORMAT or "policy" not in meta:
+        raise ValueError(f"{directory / CONFIG_FILE} is not a {POLICY_FORMAT} config")
+    pc = dict(meta["policy"])
+    known = {f.name for f in dataclasses.fields(PolicyConfig)}
+    unknown = sorted(set(pc) - known)
+    if unknown:
+        raise ValueError(f"{directory / CONFIG_FILE}: unknown policy settings {unknown} (written by a newer version?)")
     try:
-        with safe_open(str(path), framework="pt") as f:
-            cfg = json.loads((f.metadata() or {})["config"])
-        sd = load_file(str(path))
-    except Exception as e:
-        raise ValueError(f"policy checkpoint {path} is corrupt or has no config: {e}") from e
-    b = cfg["backbone"]
-    from .backbone import TinyViT
-    bb = Backbone(vit=TinyViT(**b["vit"]), dim=b["dim"], fusion_depth=b["fusion_depth"], heads=b["heads"],
-                  max_len=b["max_len"], wrist_grid=b["wrist_grid"])
-    p = Policy(PolicyConfig(**cfg), bb)
-    p.load_state_dict(sd)
-    return p
+        cfg = PolicyConfig(**pc)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{directory / CONFIG_FILE}: invalid policy config: {e}") from e
+    tensors, _ = safeio.load_safetensors(directory / WEIGHTS_FILE)
+    policy = Policy(cfg, Backbone.from_config(cfg.backbone, where=str(directory / CONFIG_FILE)))
+    try:
+        policy.load_state_dict(tensors)
+    except RuntimeError as e:
+        raise ValueError(f"{directory / WEIGHTS_FILE} does not match {directory / CONFIG_FILE}: {e}") from e
+    _check_finite_state(tensors, str(directory / WEIGHTS_FILE))
+    for nz in (policy.state_norm, policy.action_norm):
+        if not bool(nz.fitted) or not bool((nz.scale != 0).all()):
+            raise ValueError(f"{directory / WEIGHTS_FILE}: normaliser statistics are unfitted or have zero scales")
+    policy.run_config = {k: v for k, v in meta.items() if k not in ("format", "policy")}
+    return policy.to(device).eval()
+
+
+Policy.save_pretrained = save_pretrained
+Policy.from_pretrained = staticmethod(from_pretrained)

@@ -257,15 +257,28 @@ def pretrain_frames(dataset, scenes: int = 3000, seed: int = 0, seed_start: int 
     return frames
 
 
+def _at_least(lo: int):
+    def f(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
+        return v
+    return f
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m models.pretrain", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m models.pretrain", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--data", nargs="+", required=True, help="sim dataset directories (sim.data.DemoDataset)")
-    ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", required=True, help="output .safetensors path (config in PATH.json)")
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--steps", type=_at_least(1), default=1000, help="pretraining steps")
+    ap.add_argument("--batch", type=_at_least(1), default=32, help="batch size")
+    ap.add_argument("--lr", type=float, default=1e-3, help="learning rate")
+    ap.add_argument("--seed", type=_at_least(0), default=0, help="seed")
+    ap.add_argument("--out", required=True, help="output .safetensors path (config and digest in its metadata)")
+    ap.add_argument("--threads", type=_at_least(0), default=0, help="torch threads (0 = torch's default)")
     ap.add_argument("--scenes", type=int, default=3000,
                     help="extra single-frame scenes per task with the gripper anywhere (0 = demo frames only)")
     ap.add_argument("--ground-loss", default="heatmap", choices=["heatmap", "mse"])
@@ -275,6 +288,10 @@ def main(argv=None) -> int:
                     help="metres: down-weight grounding points within this distance of the gripper (0 = off, "
                          "the behaviour before the option existed)")
     args = ap.parse_args(argv)
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        ap.error(f"--lr must be a finite number > 0, got {args.lr}")
+    if args.scenes < 0:
+        ap.error(f"--scenes must be >= 0, got {args.scenes}")
     if args.threads:
         torch.set_num_threads(args.threads)
     from sim.data import DemoDataset
@@ -294,8 +311,8 @@ def main(argv=None) -> int:
                            ground_near=args.ground_near, ground_loss=args.ground_loss, eval_frames=ev,
                            image_size=int(ds.top.shape[1]))
     bb.save(args.out)
-    with open(args.out + ".log.json", "w") as f:
-        json.dump(bb.pretrain_log, f)
+    import safeio
+    safeio.write_json(args.out + ".log.json", {"log": bb.pretrain_log})
     print(f"saved {args.out} (fingerprint {bb.fingerprint()[:16]})")
     return 0
 

@@ -56,6 +56,19 @@ STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"
 ACTION_REPS = {"relative": "1xR1 + 3x0", "absolute": "1xR1 + 1x0 + 1xR1 + 1x0"}
 EVAL_SEED_BASE = 1_000_000
 START_RADIUS = 0.10   # default radius of the gripper's random start disk (TabletopEnv start_radius)
+# the narrow training distribution of the rotation-generalisation experiment: objects in the
+# half disk x > 0 (sector -90..90 degrees) with yaws in -20..20 degrees (TabletopEnv sector / yaw_range)
+NARROW_SECTOR_DEG, NARROW_YAW_DEG = (-90.0, 90.0), (-20.0, 20.0)
+
+
+def scene_kwargs(narrow: bool = False, start_radius: float = START_RADIUS) -> dict:
+    """``TabletopEnv`` keyword arguments of a run's scenes: the narrow sector and yaw range
+    (radians) when ``narrow``, and the gripper's start disk.  The one definition that data
+    collection, training and evaluation share."""
+    kw = {"sector": [math.radians(x) for x in NARROW_SECTOR_DEG],
+          "yaw_range": [math.radians(x) for x in NARROW_YAW_DEG]} if narrow else {}
+    kw["start_radius"] = float(start_radius)
+    return kw
 TRAIN_SEED_MAX = 999_999
 
 CONTROL_HZ = 10

@@ -34,7 +34,7 @@ def test_save_load_fingerprint(tmp_path):
     bb = Backbone(**BK)
     path = tmp_path / "bb.safetensors"
     bb.save(path)
-    assert (tmp_path / "bb.safetensors.json").is_file()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["bb.safetensors"]  # one file: config in its metadata
     bb2 = Backbone.load(path)
     assert bb2.fingerprint() == bb.fingerprint()
     x = torch.rand(1, 3, 32, 32)
@@ -42,7 +42,7 @@ def test_save_load_fingerprint(tmp_path):
     with pytest.raises(FileNotFoundError):
         Backbone.load(tmp_path / "missing.safetensors")
     (tmp_path / "bad.safetensors").write_bytes(b"not a safetensors file at all")
-    with pytest.raises(ValueError, match="corrupt"):
+    with pytest.raises(OSError, match="bad.safetensors: truncated or corrupted"):
         Backbone.load(tmp_path / "bad.safetensors")
     bb3 = Backbone(**BK)
     assert bb3.fingerprint() != bb.fingerprint()
@@ -63,7 +63,7 @@ def test_custom_patch_encoder_plugs_in():
         def forward(self, x):
             return self.c(x).flatten(2).transpose(1, 2)
     from models.policy import build_policy
-    p = build_policy("equivla", 4, backbone=Backbone(vit=Enc(), dim=16, heads=2), fields=2, depth=1, heads=1, horizon=4)
+    p = build_policy("equivla", 4, backbone=Backbone(vit=Enc(), dim=16, heads=2), fields=2, depth=1, heads=1, horizon=4, n_action_steps=4)
     p.fit_normalizer(torch.randn(10, 6), torch.randn(10, 5))
     obs = dict(top=torch.rand(2, 3, 16, 16), wrist=torch.rand(2, 3, 16, 16), state=torch.randn(2, 6), instruction=["a", "b"])
     assert p.predict_action_chunk(obs).shape == (2, 4, 5)
@@ -152,6 +152,6 @@ def test_pretrain_cli_adds_scenes_and_logs_heldout_error(tmp_path, capsys):
     assert main(["--data", str(d), "--steps", "2", "--batch", "4", "--scenes", "3", "--eval-data", str(d),
                  "--out", str(out)]) == 0
     assert f"{len(ds) + 3} frames" in capsys.readouterr().out
-    log = json.loads((tmp_path / "bb.safetensors.log.json").read_text())
+    log = json.loads((tmp_path / "bb.safetensors.log.json").read_text())["log"]
     assert np.isfinite(log[-1]["eval_mover_cm"]) and np.isfinite(log[-1]["eval_dest_cm"])
     assert Backbone.load(out).image_size == 64

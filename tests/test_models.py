@@ -33,7 +33,7 @@ def _obs(B=2, size=32, seed=0):
 
 def _policy(variant, u, control="relative", **kw):
     torch.manual_seed(0)
-    p = build_policy(variant, u, control=control, fields=4, depth=1, heads=2, horizon=4, backbone_kwargs=BK, **kw)
+    p = build_policy(variant, u, control=control, fields=4, depth=1, heads=2, horizon=4, n_action_steps=kw.pop("n_action_steps", 4), backbone_kwargs=BK, **kw)
     A = p.action_dim
     p.fit_normalizer(torch.randn(200, 6) * 0.3, torch.randn(200, A) * 0.1)
     _perturb(p.actor, 0.1)

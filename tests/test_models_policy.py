@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.policy import VARIANTS, build_policy, load_policy, save_policy
+from models.policy import VARIANTS, Policy, build_policy
 
 BK = dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
 
@@ -82,8 +82,8 @@ def test_absolute_control_and_config_json(tmp_path):
     p = _policy("equivla", 8, control="absolute")
     assert p.action_dim == 6 and p.config.action_rep == "1xR1 + 1x0 + 1xR1 + 1x0"
     json.dumps(dataclasses.asdict(p.config))
-    save_policy(p, tmp_path / "p.safetensors")
-    q = load_policy(tmp_path / "p.safetensors")
+    p.save_pretrained(tmp_path / "p")
+    q = Policy.from_pretrained(tmp_path / "p")
     b = _batch(A=6)
     noise = torch.randn(3, 4, 6)
     torch.testing.assert_close(p.eval().predict_action_chunk(b, noise=noise), q.eval().predict_action_chunk(b, noise=noise))
@@ -126,7 +126,7 @@ def test_bad_inputs():
         build_policy("gr00t", 8)
     with pytest.raises(ValueError, match="control"):
         build_policy("equivla", 8, control="velocity", backbone_kwargs=BK)
-    q = build_policy("baseline", 4, fields=4, depth=1, heads=2, horizon=4, backbone_kwargs=BK)
+    q = build_policy("baseline", 4, fields=4, depth=1, heads=2, horizon=4, n_action_steps=4, backbone_kwargs=BK)
     with pytest.raises(ValueError, match="normaliser not fitted"):
         q(b)
 

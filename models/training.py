@@ -1,0 +1,134 @@
+"""Training infrastructure that ``train.py`` reads in one line each: the training-state
+checkpoint (atomic as a whole, verified on read) and the non-finite guard.
+
+Layout of a run's checkpoint directory ``OUT/checkpoint``::
+
+    latest.json               # {"step", "dir"} + sha256, replaced atomically: the commit point
+    step-000250/              # one complete checkpoint, renamed into place when finished
+        policy/               # models.policy.save_pretrained: config.json, model.safetensors, manifest.json
+        optim.safetensors     # the optimizer's tensors (safeio digest)
+        state.json            # step, training config, optimizer scalars and param groups, data digest
+        manifest.json         # sizes + sha256 of optim.safetensors and state.json, written last
+
+A checkpoint is written into ``.step-NNNNNN.<random>.tmp`` and renamed to ``step-NNNNNN``;
+only then is ``latest.json`` switched to it, and only after that is the previous step
+directory (written by this module, named in the previous ``latest.json``) removed.  A kill at
+any point leaves ``latest.json`` naming a complete, verified checkpoint.  Non-finite tensors
+are refused before anything is written.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+
+import safeio
+
+from .policy import Policy, from_pretrained, save_pretrained
+
+__all__ = ["NonFiniteError", "check_finite_step", "save_training_state", "load_training_state", "latest_checkpoint",
+           "CHECKPOINT_DIR"]
+
+CHECKPOINT_DIR = "checkpoint"
+LATEST = "latest.json"
+
+
+class NonFiniteError(FloatingPointError):
+    """The loss or the gradients of a training step are NaN or inf (message names the step)."""
+
+
+def check_finite_step(step: int, loss: torch.Tensor, grad_norm: torch.Tensor) -> None:
+    """Raise :class:`NonFiniteError` naming ``step`` when the loss or the gradient norm (the
+    value ``clip_grad_norm_`` returns: inf/NaN iff some gradient is) is not finite -- called
+    before ``optimizer.step()``, so the weights and every checkpoint stay finite."""
+    lv, gv = float(loss.detach()), float(grad_norm)
+    if not (math.isfinite(lv) and math.isfinite(gv)):
+        raise NonFiniteError(f"non-finite training step {step}: loss {lv}, gradient norm {gv}; the optimizer "
+                             f"step was not taken and the last checkpoint is untouched (lower --lr, check the data)")
+
+
+def _optim_tensors(opt: torch.optim.Optimizer) -> tuple[dict, dict, list]:
+    sd = opt.state_dict()
+    flat, scalars = {}, {}
+    for pi, st in sd["state"].items():
+        for k, v in st.items():
+            (flat if torch.is_tensor(v) else scalars)[f"{pi}.{k}"] = v
+    return flat, scalars, sd["param_groups"]
+
+
+def latest_checkpoint(out) -> Path | None:
+    """The step directory ``OUT/checkpoint/latest.json`` names, or None when there is none."""
+    root = Path(out) / CHECKPOINT_DIR
+    if not (root / LATEST).exists():
+        return None
+    latest = safeio.read_json(root / LATEST, verify=True)
+    d = root / str(latest["dir"])
+    if not d.is_dir():
+        raise safeio.IntegrityError(f"{root / LATEST} names {d}, which does not exist")
+    return d
+
+
+def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: int, state: dict,
+                        run_config: dict) -> Path:
+    """Write the checkpoint of ``step`` (see the module docstring) and make it the latest.
+
+    ``state`` (JSON-serialisable: e.g. the data digest) is stored in ``state.json`` beside the
+    step and the optimizer's scalars; ``run_config`` goes into the policy directory
+    (``policy.run_config`` after loading)."""
+    root = Path(out) / CHECKPOINT_DIR
+    root.mkdir(parents=True, exist_ok=True)
+    flat, scalars, groups = _optim_tensors(opt)
+    bad = [k for k, v in flat.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise NonFiniteError(f"refusing to checkpoint step {step}: optimizer state {bad[:3]} is not finite")
+    prev = latest_checkpoint(out)
+    name = f"step-{step:06d}"
+    tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{name}.", suffix=".tmp"))
+    try:
+        save_pretrained(policy, tmp / "policy", extra={"run": run_config})
+        safeio.save_safetensors(tmp / "optim.safetensors", flat)
+        safeio.write_json(tmp / "state.json", {"step": int(step), "optim_scalars": scalars, "param_groups": groups,
+                                               **state})
+        safeio.write_manifest(tmp, ["optim.safetensors", "state.json"], {"step": int(step)})
+        final = root / name
+        if final.exists():  # the same step saved again (a resumed run): only if it is ours
+            if final == prev:
+                raise FileExistsError(f"{final} is the latest checkpoint; not overwriting it")
+            if not (final / safeio.MANIFEST).is_file():
+                raise FileExistsError(f"{final} exists and is not a checkpoint of this trainer; move it away")
+            shutil.rmtree(final)
+        tmp.rename(final)
+    except BaseException:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        raise
+    safeio.write_json(root / LATEST, {"step": int(step), "dir": name})
+    if prev is not None and prev != final and (prev / safeio.MANIFEST).is_file():
+        shutil.rmtree(prev)  # the previous checkpoint, written by this function
+    return final
+
+
+def load_training_state(out, device="cpu") -> tuple[Policy, dict, dict] | None:
+    """``(policy, optimizer_state_dict, state)`` of the latest checkpoint of run ``out``, every
+    file verified (``safeio.IntegrityError`` names a corrupted one), or None without one."""
+    d = latest_checkpoint(out)
+    if d is None:
+        return None
+    safeio.read_manifest(d)
+    policy = from_pretrained(d / "policy", device=device)
+    state = safeio.read_json(d / "state.json", verify=True)
+    flat, _ = safeio.load_safetensors(d / "optim.safetensors", device=str(device))
+    per: dict = {}
+    for key, v in list(flat.items()) + list(state.pop("optim_scalars").items()):
+        pi, k = key.split(".", 1)
+        per.setdefault(int(pi), {})[k] = v
+    return policy, {"state": per, "param_groups": state.pop("param_groups")}, state
+
+
+def config_dict(cfg) -> dict:
+    """A (nested) config dataclass as plain JSON-serialisable dicts."""
+    return dataclasses.asdict(cfg)

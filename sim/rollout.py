@@ -1,0 +1,454 @@
+"""The project's one closed-loop rollout runner: seeded, vectorised policy evaluation.
+
+    from sim.rollout import run_episodes, evaluate, summary_line, wilson
+    res = run_episodes(policy, "pick_place", 20, seed=0, workers=2)
+    print(summary_line(res))
+
+``sim`` does not import ``models``: the policy only has to satisfy :class:`RolloutPolicy`.
+
+Seeding rule (what makes a count reproducible)
+-----------------------------------------------
+* Episode ``i`` (``0 <= i < episodes``) is the scene ``env.reset(seed=seed_base + i,
+  options={"rotation": rotation})`` (``seed_base`` defaults to ``sim.EVAL_SEED_BASE``, the
+  first evaluation seed, disjoint from the demonstration seeds 0 .. 999,999).
+* The ``c``-th prediction of episode ``i`` (``c = 0, 1, ...``, counted within the episode) gets
+  the initial flow noise ``np.random.default_rng([seed, seed_base + i, c]).standard_normal(
+  policy.chunk_shape, dtype=np.float32)``; the rollout passes it to
+  ``policy.predict_action_chunk(batch, noise)`` so the policy never draws global random numbers.
+* Hence an episode's trajectory depends only on ``(policy, task, env_kwargs, rotation, seed,
+  seed_base + i, n_action_steps, instruction)``: the same call gives identical results, and
+  ``workers`` (how many envs run side by side, and so how the policy's batches are composed)
+  does not change any count -- provided the policy's per-row output does not depend on which
+  other rows share its batch (true for a per-sample network up to floating-point summation
+  order; see :func:`run_episodes`).
+
+Scheduling: a vector env of ``workers`` envs (:func:`sim.env.make_vec_env`, autoreset
+disabled) works through the episodes as a queue.  All running episodes predict a chunk at the
+same time and execute its first ``n_action_steps`` actions open loop; an env whose episode ends
+mid-chunk holds still until the chunk is over, is then reset (masked reset) with the next
+episode's seed and joins the next prediction.  Envs with no episode left are stepped with a
+"hold" action and ignored.  ``make_vec_env`` uses the ``spawn`` start method: scripts that call
+this module must guard their entry point with ``if __name__ == "__main__":``.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from numbers import Integral, Real
+from typing import Any, Iterable, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from .env import ACTION_REPS, EVAL_SEED_BASE, TabletopEnv, make_vec_env, task_spec
+
+__all__ = ["RolloutPolicy", "wilson", "episode_noise", "run_episodes", "evaluate", "summary_line"]
+
+
+# ----------------------------------------------------------------------------- statistics
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval ``(lo, hi)`` of a success rate ``k / n`` (``z = 1.96``: 95%).
+
+    ``n = 0`` gives the uninformative ``(0.0, 1.0)``.  E.g. ``wilson(0, 10) = (0.0, 0.278)``,
+    ``wilson(5, 10) = (0.237, 0.763)``.
+    """
+    if isinstance(k, bool) or isinstance(n, bool) or not isinstance(k, Integral) or not isinstance(n, Integral):
+        raise ValueError(f"wilson: k and n must be integers, got k={k!r}, n={n!r}")
+    k, n = int(k), int(n)
+    if n < 0 or not 0 <= k <= max(n, 0):
+        raise ValueError(f"wilson: need 0 <= k <= n, got k={k}, n={n}")
+    if not (isinstance(z, Real) and math.isfinite(z) and z > 0):
+        raise ValueError(f"wilson: z must be a positive finite number, got {z!r}")
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    z2 = z * z
+    den = 1 + z2 / n
+    c = (p + z2 / (2 * n)) / den
+    h = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / den
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+# ----------------------------------------------------------------------------- policy protocol
+class RolloutPolicy(Protocol):
+    """What :func:`run_episodes` needs from a policy (``models.Policy`` satisfies it).
+
+    * ``chunk_shape -> (H, A)``: prediction horizon and action dimension (``A`` must match the
+      env's action space for ``control``: 5 relative, 6 absolute).
+    * ``n_action_steps -> int``: how many actions of each chunk are executed open loop
+      (default of ``run_episodes(n_action_steps=None)``; 1 <= n_action_steps <= H).
+    * ``predict_action_chunk(batch, noise) -> (B, H, A)`` raw env action units, a torch tensor
+      or numpy array.  ``batch``:
+
+      - ``"top"``, ``"wrist"``: uint8 torch tensors ``(B, S, S, 3)`` (the env's images);
+      - ``"state"``: float32 torch tensor ``(B, 6)`` (``[x, y, z, cos yaw, sin yaw, width]``);
+      - ``"instruction"``: ``list[str]`` of length B;
+      - one entry per name in ``privileged_keys`` copied from the env's ``info``: floating
+        arrays as float32 tensors (``"focus_xy"``: ``(B, 2, 2)``), integer/bool arrays as
+        tensors of their dtype, anything else as a list.
+
+      ``noise``: float32 torch tensor ``(B, H, A)`` on the rollout's ``device``, the initial
+      flow sample in the policy's normalised action space (see the module's seeding rule).
+      Rows are episodes; a row's output must depend on that row only.
+    * optional ``privileged_keys -> tuple[str, ...]`` (default ``()``): info keys to pass in the
+      batch, e.g. ``("focus_xy",)`` for a focus-oracle diagnostic.
+    * optional ``control -> "relative" | "absolute"``: used when ``run_episodes(control=None)``
+      (falls back to ``policy.config.control``, then ``"relative"``).
+    """
+
+    @property
+    def chunk_shape(self) -> tuple[int, int]: ...
+
+    @property
+    def n_action_steps(self) -> int: ...
+
+    def predict_action_chunk(self, batch: dict, noise: torch.Tensor) -> Any: ...
+
+
+def episode_noise(seed: int, scene_seed: int, call_index: int, chunk_shape: Sequence[int]) -> np.ndarray:
+    """The initial flow noise of prediction ``call_index`` of the episode on scene ``scene_seed``:
+    ``np.random.default_rng([seed, scene_seed, call_index]).standard_normal(chunk_shape)``, float32."""
+    return np.random.default_rng([int(seed), int(scene_seed), int(call_index)]).standard_normal(
+        tuple(chunk_shape), dtype=np.float32)
+
+
+# ----------------------------------------------------------------------------- validation
+def _int_arg(name: str, v, lo: int | None = None, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, Integral):
+        raise ValueError(f"{name} must be an integer, got {v!r} ({type(v).__name__})")
+    v = int(v)
+    if lo is not None and v < lo:
+        raise ValueError(f"{name} must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{name} must be <= {hi}, got {v}")
+    return v
+
+
+def _policy_control(policy, control):
+    if control is None:
+        control = getattr(policy, "control", None)
+    if control is None:
+        control = getattr(getattr(policy, "config", None), "control", None)
+    if control is None:
+        control = "relative"
+    if control not in ACTION_REPS:
+        raise ValueError(f"control must be one of {sorted(ACTION_REPS)} (or None: the policy's), got {control!r}")
+    return control
+
+
+def _prepare(policy, task, episodes, *, seed, seed_base, workers, rotation, env_kwargs, control,
+             n_action_steps, device, record_frames, instruction, progress) -> dict:
+    """Validate every argument of :func:`run_episodes` (raises ValueError naming the argument)."""
+    if not callable(getattr(policy, "predict_action_chunk", None)):
+        raise ValueError("policy must have a predict_action_chunk(batch, noise) method (see RolloutPolicy)")
+    if not isinstance(task, str):
+        raise ValueError(f"task must be a task name or gymnasium id (str), got {task!r}")
+    name = task_spec(task).name  # ValueError: unknown task
+    episodes = _int_arg("episodes", episodes, lo=1)
+    workers = _int_arg("workers", workers, lo=1)
+    seed = _int_arg("seed", seed, lo=0)
+    seed_base = _int_arg("seed_base", seed_base, lo=0)
+    if isinstance(rotation, bool) or not isinstance(rotation, Real) or not math.isfinite(float(rotation)):
+        raise ValueError(f"rotation must be a finite number of radians, got {rotation!r}")
+    if env_kwargs is None:
+        env_kwargs = {}
+    if not isinstance(env_kwargs, dict):
+        raise ValueError(f"env_kwargs must be a dict or None, got {type(env_kwargs).__name__}")
+    for k in ("control", "task"):
+        if k in env_kwargs:
+            raise ValueError(f"env_kwargs must not contain {k!r} (pass it as the {k} argument)")
+    control = _policy_control(policy, control)
+    cs = getattr(policy, "chunk_shape", None)
+    if (not isinstance(cs, (tuple, list)) or len(cs) != 2
+            or any(isinstance(x, bool) or not isinstance(x, Integral) or x < 1 for x in cs)):
+        raise ValueError(f"policy.chunk_shape must be (horizon, action_dim) positive ints, got {cs!r}")
+    H, A = int(cs[0]), int(cs[1])
+    if n_action_steps is None:
+        n_action_steps = getattr(policy, "n_action_steps", None)
+        if n_action_steps is None:
+            raise ValueError("n_action_steps is None and the policy has no n_action_steps attribute")
+        n_action_steps = _int_arg("n_action_steps (policy.n_action_steps)", n_action_steps, lo=1, hi=H)
+    else:
+        n_action_steps = _int_arg("n_action_steps", n_action_steps, lo=1, hi=H)
+    priv = getattr(policy, "privileged_keys", ()) or ()
+    if isinstance(priv, str) or not all(isinstance(k, str) for k in priv):
+        raise ValueError(f"policy.privileged_keys must be a tuple of info key names, got {priv!r}")
+    if instruction is not None and not isinstance(instruction, str):
+        raise ValueError(f"instruction must be a str or None, got {type(instruction).__name__}")
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"device: {e}") from None
+    # Build one env in this process: bad env_kwargs fail here, with their own message, rather
+    # than inside a spawned worker; it also gives the action box and the time limit.
+    probe = TabletopEnv(name, control=control, **env_kwargs)
+    try:
+        low, high = probe.action_space.low.copy(), probe.action_space.high.copy()
+        max_steps = probe.max_steps
+    finally:
+        probe.close()
+    if low.shape != (A,):
+        raise ValueError(f"policy.chunk_shape action dim {A} does not match control={control!r} "
+                         f"(actions of shape {low.shape})")
+    return dict(policy=policy, task=name, episodes=episodes, seed=seed, seed_base=seed_base,
+                workers=min(workers, episodes), rotation=float(rotation), env_kwargs=dict(env_kwargs),
+                control=control, H=H, A=A, n_exec=n_action_steps, device=device,
+                record_frames=bool(record_frames), instruction=instruction, progress=bool(progress),
+                priv=tuple(priv), low=low, high=high, max_steps=max_steps)
+
+
+# ----------------------------------------------------------------------------- rollout
+def _to_batch_value(a: np.ndarray, device):
+    if a.dtype.kind == "f":
+        return torch.from_numpy(np.ascontiguousarray(a, np.float32)).to(device)
+    if a.dtype.kind in "iub":
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+    return list(a)
+
+
+def _as_numpy(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().to(torch.float32).cpu().numpy()
+    return np.asarray(x, np.float32)
+
+
+def _hold_actions(state: np.ndarray, control: str) -> np.ndarray:
+    """(N, A) actions that keep each gripper where it is, open (for envs without an episode)."""
+    n = state.shape[0]
+    if control == "relative":
+        a = np.zeros((n, 5), np.float32)
+        a[:, 4] = -1.0
+        return a
+    a = np.concatenate([state[:, :5], -np.ones((n, 1), np.float32)], axis=1)
+    return a.astype(np.float32)
+
+
+def _run(cfg: dict) -> dict:
+    from tqdm import tqdm
+
+    policy, E, W = cfg["policy"], cfg["episodes"], cfg["workers"]
+    seed, base, H, A, n_exec = cfg["seed"], cfg["seed_base"], cfg["H"], cfg["A"], cfg["n_exec"]
+    device, priv, rot = cfg["device"], cfg["priv"], cfg["rotation"]
+    success = [False] * E
+    length = [0] * E
+    calls = [0] * E
+    frames: dict[int, list] = {}
+    slot_ep = np.full(W, -1, np.int64)        # episode index running in each env (-1: none)
+    cur: dict[str, Any] = {}                  # per-env latest observation / privileged info
+
+    def store(obs, info, rows):
+        if not cur:
+            cur.update(top=np.empty((W,) + obs["top"].shape[1:], np.uint8),
+                       wrist=np.empty((W,) + obs["wrist"].shape[1:], np.uint8),
+                       state=np.empty((W,) + obs["state"].shape[1:], np.float32),
+                       instruction=[""] * W)
+            for k in priv:
+                if k not in info:
+                    raise ValueError(f"policy.privileged_keys asks for info[{k!r}], which the env does not "
+                                     f"provide (info keys: {sorted(x for x in info if not x.startswith('_'))})")
+                v = np.asarray(info[k])
+                cur["priv:" + k] = np.empty(v.shape, v.dtype)
+        for s in rows:
+            cur["top"][s], cur["wrist"][s], cur["state"][s] = obs["top"][s], obs["wrist"][s], obs["state"][s]
+            cur["instruction"][s] = str(obs["instruction"][s])
+            for k in priv:
+                cur["priv:" + k][s] = np.asarray(info[k])[s]
+
+    env = make_vec_env(cfg["task"], W, control=cfg["control"], **cfg["env_kwargs"])
+    bar = tqdm(total=E, desc=cfg["task"], unit="ep", file=sys.stderr, disable=not cfg["progress"],
+               dynamic_ncols=True)
+    try:
+        slot_ep[:] = np.arange(W)
+        next_ep = W
+        obs, info = env.reset(seed=[base + i for i in range(W)], options={"rotation": rot})
+        store(obs, info, range(W))
+        if cfg["record_frames"]:
+            for s in range(W):
+                frames[base + s] = [cur["top"][s].copy()]
+        while (slot_ep >= 0).any():
+            rows = np.nonzero(slot_ep >= 0)[0]
+            eps = slot_ep[rows]
+            batch = {"top": torch.from_numpy(cur["top"][rows]).to(device),
+                     "wrist": torch.from_numpy(cur["wrist"][rows]).to(device),
+                     "state": torch.from_numpy(cur["state"][rows]).to(device),
+                     "instruction": ([cur["instruction"][s] for s in rows] if cfg["instruction"] is None
+                                     else [cfg["instruction"]] * len(rows))}
+            for k in priv:
+                batch[k] = _to_batch_value(cur["priv:" + k][rows], device)
+            noise = np.stack([episode_noise(seed, base + e, calls[e], (H, A)) for e in eps])
+            for e in eps:
+                calls[e] += 1
+            with torch.no_grad():
+                chunk = _as_numpy(policy.predict_action_chunk(batch, torch.from_numpy(noise).to(device)))
+            if chunk.ndim != 3 or chunk.shape[0] != len(rows) or chunk.shape[2] != A or chunk.shape[1] < n_exec:
+                raise ValueError(f"policy.predict_action_chunk returned shape {chunk.shape}; expected "
+                                 f"({len(rows)}, {H}, {A}) with at least n_action_steps={n_exec} steps")
+            if not np.all(np.isfinite(chunk[:, :n_exec])):
+                bad = sorted(int(base + e) for e, ok in zip(eps, np.isfinite(chunk[:, :n_exec]).all(axis=(1, 2)))
+                             if not ok)
+                raise ValueError(f"policy returned non-finite actions for scene seeds {bad}")
+            live = np.zeros(W, bool)
+            live[rows] = True
+            for t in range(n_exec):
+                act = _hold_actions(cur["state"], cfg["control"])   # ended / idle envs hold still
+                lv = live[rows]
+                act[rows[lv]] = np.clip(chunk[lv, t], cfg["low"], cfg["high"])
+                obs, _, term, trunc, info = env.step(act.astype(np.float32))
+                store(obs, info, range(W))
+                ok = np.asarray(info["success"], bool)
+                done = np.asarray(term, bool) | np.asarray(trunc, bool)
+                for s in np.nonzero(live)[0]:
+                    e = int(slot_ep[s])
+                    length[e] += 1
+                    if cfg["record_frames"]:
+                        frames[base + e].append(cur["top"][s].copy())
+                    if done[s]:
+                        success[e] = bool(ok[s])
+                        live[s] = False
+                        bar.set_postfix(success=f"{sum(success)}/{bar.n + 1}", refresh=False)
+                        bar.update(1)
+                if not live.any():
+                    break
+            # envs whose episode ended take the next episodes (in slot order: deterministic)
+            ended = [s for s in rows if not live[s]]
+            reset = np.zeros(W, bool)
+            seeds: list = [None] * W
+            for s in ended:
+                if next_ep < E:
+                    slot_ep[s] = next_ep
+                    seeds[s] = base + next_ep
+                    reset[s] = True
+                    next_ep += 1
+                else:
+                    slot_ep[s] = -1
+            if reset.any():
+                opts = {"rotation": rot}
+                if not reset.all():
+                    opts["reset_mask"] = reset   # gymnasium pops it from this (fresh) dict
+                obs, info = env.reset(seed=seeds, options=opts)
+                # a masked reset returns {} info (zeros) for the other envs: keep only reset rows
+                store(obs, info, np.nonzero(reset)[0])
+                if cfg["record_frames"]:
+                    for s in np.nonzero(reset)[0]:
+                        frames[int(seeds[s])] = [cur["top"][s].copy()]
+    finally:
+        bar.close()
+        env.close()
+
+    k = int(sum(success))
+    out = {"task": cfg["task"], "episodes": E, "successes": k, "success_rate": k / E, "ci95": wilson(k, E),
+           "per_episode": [{"seed": base + i, "success": success[i], "length": length[i]} for i in range(E)],
+           "mean_length": float(np.mean(length)), "seed": seed, "seed_base": base,
+           "rotation_deg": math.degrees(rot), "n_action_steps": n_exec, "workers": W,
+           "control": cfg["control"]}
+    if cfg["instruction"] is not None:
+        out["instruction_override"] = cfg["instruction"]
+    if cfg["record_frames"]:
+        out["frames"] = {s: frames[s] for s in sorted(frames)}
+    return out
+
+
+def run_episodes(policy: RolloutPolicy, task: str, episodes: int, *, seed: int = 0,
+                 seed_base: int = EVAL_SEED_BASE, workers: int = 2, rotation: float = 0.0,
+                 env_kwargs: dict | None = None, control: str | None = None,
+                 n_action_steps: int | None = None, device="cpu", record_frames: bool = False,
+                 instruction: str | None = None, progress: bool = False) -> dict:
+    """Run ``episodes`` seeded closed-loop episodes of ``task`` with ``policy``.
+
+    Args:
+        policy: a :class:`RolloutPolicy`.
+        task: short name (``"pick_place"``) or gymnasium id.
+        episodes: number of episodes (>= 1); episode ``i`` is scene seed ``seed_base + i``.
+        seed: non-negative int seeding the policy's flow noise (module docstring's rule).
+        seed_base: first scene seed (non-negative; default ``EVAL_SEED_BASE``; 0 replays the
+            demonstration scenes, a diagnostic).
+        workers: envs stepped side by side (>= 1; capped at ``episodes``); no count depends on it.
+        rotation: whole-scene rotation in **radians** (finite), ``reset(options={"rotation": .})``.
+        env_kwargs: extra :class:`sim.env.TabletopEnv` kwargs (``sector``, ``start_radius``,
+            ``image_size``, ``max_steps`` ...; not ``control``).
+        control: ``"relative"``/``"absolute"``; None = the policy's (``policy.control``, then
+            ``policy.config.control``, then ``"relative"``).
+        n_action_steps: actions of each chunk executed open loop (1 .. H); None = the policy's.
+        device: torch device of the batch tensors and the noise.
+        record_frames: also return every episode's top images.
+        instruction: language ablation -- the policy sees this text instead of each env's own
+            instruction (scenes and success checks are unchanged).
+        progress: tqdm bar over episodes on stderr.
+
+    Actions are clipped to the env's action box before stepping.  An episode ends on success,
+    physics error (both ``terminated``) or the env's time limit (``truncated``); its ``length``
+    counts the env steps taken, its ``success`` is the env's ``info["success"]`` at the end.
+
+    Returns ``{"task", "episodes", "successes", "success_rate", "ci95": (lo, hi) Wilson 95%,
+    "per_episode": [{"seed", "success", "length"}] in episode order, "mean_length", "seed",
+    "seed_base", "rotation_deg", "n_action_steps", "workers" (envs used), "control"}`` plus
+    ``"instruction_override"`` when ``instruction`` is given and ``"frames": {scene_seed:
+    [top (S, S, 3) uint8, ...]}`` (reset frame + one per step: ``length + 1`` frames) with
+    ``record_frames``.
+
+    Determinism: identical for any ``workers`` as long as the policy is row-independent; a
+    real network's batched kernels may differ in the last float bits between batch sizes,
+    which can in rare borderline cases change an outcome (``workers=1`` is the reference).
+    """
+    cfg = _prepare(policy, task, episodes, seed=seed, seed_base=seed_base, workers=workers, rotation=rotation,
+                   env_kwargs=env_kwargs, control=control, n_action_steps=n_action_steps, device=device,
+                   record_frames=record_frames, instruction=instruction, progress=progress)
+    return _run(cfg)
+
+
+def evaluate(policy: RolloutPolicy, tasks: str | Iterable[str], episodes: int, **kw) -> dict:
+    """:func:`run_episodes` on each task (same keyword arguments; all validated before any runs).
+
+    Returns ``{"tasks": {name: run_episodes result}, "successes", "episodes", "success_rate",
+    "ci95"}`` (pooled over tasks, Wilson 95%) plus the shared settings ``seed``, ``seed_base``,
+    ``rotation_deg``, ``n_action_steps`` (and ``instruction_override`` when given).
+    """
+    if isinstance(tasks, str):
+        tasks = [tasks]
+    tasks = list(tasks)
+    if not tasks:
+        raise ValueError("tasks must name at least one task")
+    names = []
+    for t in tasks:
+        if not isinstance(t, str):
+            raise ValueError(f"tasks must be task names or gymnasium ids, got {t!r}")
+        names.append(task_spec(t).name)
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"tasks lists {dup} more than once")
+    defaults = dict(seed=0, seed_base=EVAL_SEED_BASE, workers=2, rotation=0.0, env_kwargs=None, control=None,
+                    n_action_steps=None, device="cpu", record_frames=False, instruction=None, progress=False)
+    unknown = sorted(set(kw) - set(defaults))
+    if unknown:
+        raise ValueError(f"evaluate: unknown keyword argument(s) {unknown}; expected some of {sorted(defaults)}")
+    args = {**defaults, **kw}
+    cfgs = [_prepare(policy, n, episodes, **args) for n in names]
+    res = {c["task"]: _run(c) for c in cfgs}
+    k = sum(r["successes"] for r in res.values())
+    n = sum(r["episodes"] for r in res.values())
+    first = next(iter(res.values()))
+    out = {"tasks": res, "successes": k, "episodes": n, "success_rate": k / n, "ci95": wilson(k, n),
+           **{x: first[x] for x in ("seed", "seed_base", "rotation_deg", "n_action_steps")}}
+    if args["instruction"] is not None:
+        out["instruction_override"] = args["instruction"]
+    return out
+
+
+def summary_line(result: dict) -> str:
+    """One line for a :func:`run_episodes` or :func:`evaluate` result, e.g.
+    ``pick_place: 13/20 = 0.650 (95% CI 0.433-0.819), mean length 84.2, seeds 1000000..1000019,
+    noise seed 0, rotation 0 deg, n_action_steps 8``."""
+    lo, hi = result["ci95"]
+    head = result["task"] if "task" in result else "overall (" + ", ".join(result["tasks"]) + ")"
+    s = (f"{head}: {result['successes']}/{result['episodes']} = {result['success_rate']:.3f} "
+         f"(95% CI {lo:.3f}-{hi:.3f})")
+    if "mean_length" in result:
+        s += f", mean length {result['mean_length']:.1f}"
+    per_task = result["episodes"] // max(len(result.get("tasks", [None])), 1)
+    s += (f", seeds {result['seed_base']}..{result['seed_base'] + per_task - 1}"
+          f"{'' if 'task' in result else ' per task'}, "
+          f"noise seed {result['seed']}, rotation {result['rotation_deg']:g} deg, "
+          f"n_action_steps {result['n_action_steps']}")
+    if "instruction_override" in result:
+        s += f", instruction {result['instruction_override']!r}"
+    return s
