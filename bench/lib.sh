@@ -1,6 +1,6 @@
 # Shared helpers of bench/reproduce*.sh (sourced, not run).  Every step is resumable: a finished
 # run is not retrained, an existing result file is not recomputed.
-#   train OUT [train.py flags...]    -> OUT/ (log in OUT.log), skipped if OUT/model.safetensors exists
+#   train OUT [train.py flags...]    -> OUT/ (log in OUT.log), skipped if OUT/policy/manifest.json exists
 #   result FILE eval.py-args...      -> FILE (JSON), written via FILE.tmp + rename, skipped if present
 # Both append their wall time to runs/reproduce-times.log; train archives the run's metrics.jsonl
 # in $R/metrics/.  COMMON holds the flags every train shares.
@@ -11,7 +11,7 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 stamp() { echo "$(date -u +%FT%TZ) $*" >> runs/reproduce-times.log; }
 train() {
   local out=$1; shift
-  [ -f "$out/model.safetensors" ] && return 0
+  [ -f "$out/policy/manifest.json" ] && return 0
   local t0=$SECONDS
   python3 train.py $COMMON --out "$out" "$@" > "$out.log" 2>&1 || { echo "FAILED: train $out (see $out.log)"; return 1; }
   stamp "train $out $((SECONDS - t0)) s"

@@ -29,11 +29,11 @@ noinstr() { result "$R/success-$(basename "$1")-noinstr.json" success --run "$1"
 t0=$SECONDS
 python3 -c "
 import sim
-from sim.collect import collect, narrow_kwargs
-from train import NARROW_SECTOR, NARROW_YAW
+from sim.collect import collect
+from sim.env import scene_kwargs
 import pathlib
 for d, kw, c in (('data/place-relative', {'start_radius': 0.1}, 'relative'),
-                 ('data/place-relative-narrow', dict(narrow_kwargs(NARROW_SECTOR, NARROW_YAW), start_radius=0.1), 'relative'),
+                 ('data/place-relative-narrow', scene_kwargs(True, 0.1), 'relative'),
                  ('data/place-absolute', {'start_radius': 0.1}, 'absolute')):
     if not (pathlib.Path(d) / 'index.json').exists():
         print(collect('place', 100, d, control=c, env_kwargs=kw, progress=False))

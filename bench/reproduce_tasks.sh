@@ -52,7 +52,7 @@ esac
 for v in baseline equiactor equivla; do
   for t in place pick_place stack align; do
     f="$R/focus-all-$v-s1-$t.json"
-    [ -s "$f" ] || [ ! -f "runs/all-$v-s1/model.safetensors" ] && continue
+    [ -s "$f" ] || [ ! -f "runs/all-$v-s1/policy/manifest.json" ] && continue
     python3 bench/diagnose_policy.py --run runs/all-$v-s1 --data data/$t-heldout --frames 256 --samples 2 > "$f.tmp" \
       && mv "$f.tmp" "$f"
   done

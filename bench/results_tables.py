@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from eval import wilson  # noqa: E402
+from sim.rollout import wilson  # noqa: E402
 
 VARIANTS = (("baseline", "GR00T-style baseline"), ("equiactor", "baseline + EquiActor"), ("equivla", "EquiVLA"))
 
@@ -47,11 +47,11 @@ ARCHIVE = Path("docs/results/metrics")
 
 def metrics_file(run):
     """(path, finished) of a run's metrics log: ``RUNS/run/metrics.jsonl`` while the run is on
-    this machine (finished once its final ``model.safetensors`` exists), else the copy
+    this machine (finished once its final ``policy/`` exists), else the copy
     ``bench/lib.sh`` archives in ``ARCHIVE/run.jsonl`` when a run finishes; (None, False) if neither."""
     m = RUNS / run / "metrics.jsonl"
     if m.exists():
-        return m, (RUNS / run / "model.safetensors").exists()
+        return m, (RUNS / run / "policy" / "manifest.json").exists()
     a = ARCHIVE / f"{run}.jsonl"
     return (a, True) if a.exists() else (None, False)
 
@@ -65,7 +65,7 @@ def metrics_rows(run):
 def train_time(run):
     """Training-loop seconds from metrics.jsonl; a killed-and-resumed run restarts its clock,
     so the segments are summed (marked with the number of segments).  A run without its final
-    ``model.safetensors`` is still training (or was stopped): its time is marked unfinished."""
+    ``policy/`` is still training (or was stopped): its time is marked unfinished."""
     rows = metrics_rows(run)
     if not rows:
         return "-"

@@ -16,130 +16,419 @@ parameterisations of the executed command, whichever mode was used to collect),
 ``index.json``: ``format``, ``version``, ``task``, ``gym_id``, ``control`` (mode executed),
 ``fps``, ``image_size``, ``state_rep``, ``action_reps``, ``episodes`` (list of ``{id, seed,
 instruction, length, shard}``), ``shards`` (list of ``{file, sha256, bytes, episodes}``),
-``failed_seeds``, ``env_kwargs``.
+``failed_seeds``, ``env_kwargs``, ``sha256`` (digest of the rest, version 2).
 
 Rotation rules of the stored arrays: ``state`` follows ``sim.STATE_REP``, the action arrays
 ``sim.ACTION_REPS``; ``focus_xy`` rows and ``object_pos[..., :2]`` are rho_1; ``top`` images
 rotate, ``wrist`` images are invariant.
 
-Safety: no pickle anywhere; every shard's sha256 is checked when read; shards and the index are
-written to a temporary file and moved into place with ``os.replace`` (an interrupted collection
-never leaves a half-written shard; unindexed leftovers are removed on resume).
+Safety: no pickle anywhere.  Every write goes through ``safeio.atomic_write`` (a uniquely named
+temporary file in the directory, ``fsync``, ``os.replace``; a failing write -- e.g. disk full --
+removes only its own temporary file), so readers see the previous file or the new one, never a
+mix.  The index is the commit point: a shard is written first and becomes part of the dataset
+when the index naming it has been replaced.  Digests: ``index.json`` carries a ``sha256`` of its
+content (``safeio.write_json``); each shard's sha256 is listed in the index and the shard's
+metadata also carries a safeio content digest (``safeio.sha256``), so ``read_shard`` verifies
+even without the index.  Any mismatch, truncation or malformed content raises
+:class:`DatasetError` (a ``safeio.IntegrityError``) naming the file.  Version-1 datasets (from
+before the digests) are still read: their index has no digest and their shards are checked
+against the index's sha256 only; resuming one rewrites its index as version 2.
+
+Nothing here ever deletes a file.  A killed collection can leave a temporary file
+(``.NAME.XXXXXXXX.tmp``) or a shard the index does not name; readers ignore both, a rerun
+overwrites such a shard when it writes the shard of the same name, and temporary files are
+reported (``DemoWriter.leftover_files``), not removed.  A directory holding anything but our
+index, shards and temporary files is refused by the writer (:func:`inspect_dir`).
 
 Seeds convention: demonstrations use seeds 0 .. 999_999 (``sim.TRAIN_SEED_MAX``); evaluation
 uses seeds from ``sim.EVAL_SEED_BASE = 1_000_000``.
 """
 from __future__ import annotations
 
+import copy
+import errno
 import hashlib
 import json
 import math
+import numbers
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 
+import safeio
+
 FORMAT = "equivla-sim-demos"
-VERSION = 1
+VERSION = 2                    # 2: index.json carries a sha256 digest, shards a safeio digest
+READ_VERSIONS = (1, 2)         # 1: written before the digests existed (still readable)
+INDEX = "index.json"
 STEP_KEYS = ("top", "wrist", "state", "actions_relative", "actions_absolute", "focus_xy",
              "object_pos", "object_yaw")
+SHARD_KEYS = STEP_KEYS + ("episode", "step")
+SHARD_RE = re.compile(r"shard_\d{5}\.safetensors")
+# temporary files of this module's writes: safeio.atomic_write's ``.NAME.XXXXXXXX.tmp`` and the
+# ``NAME.tmp`` of version 1; a killed run can leave one behind, nothing here ever deletes one
+_TEMP_RE = re.compile(r"\.(?:index\.json|shard_\d{5}\.safetensors)\.[A-Za-z0-9_]+\.tmp"
+                      r"|(?:index\.json|shard_\d{5}\.safetensors)\.tmp")
+DIGEST_KEY = safeio.DIGEST_KEY
+sha256_file = safeio.sha256_file
 
 
-class DatasetError(IOError):
-    """A dataset file is missing, truncated, corrupted or inconsistent (message names it)."""
+class DatasetError(safeio.IntegrityError):
+    """A dataset file is missing, truncated, corrupted or inconsistent, or a directory is not a
+    dataset of ours (the message names the file or directory).  A ``safeio.IntegrityError``
+    (hence an ``OSError``)."""
 
 
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def is_own_temp(name: str) -> bool:
+    """Whether ``name`` is a temporary file name this module's writes use."""
+    return bool(_TEMP_RE.fullmatch(name))
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+# ----------------------------------------------------------------------------- writing files
+
+
+def _write_error(path, e: OSError) -> OSError:
+    what = {errno.ENOSPC: "disk full (no space left on device)",
+            errno.EDQUOT: "disk quota exceeded"}.get(e.errno, e.strerror or str(e))
+    return OSError(e.errno, f"{what} while writing dataset file {path}; the files committed "
+                            f"before it (index.json as it was and the shards it names) are intact: "
+                            f"free space and rerun the same command to resume")
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """``safeio.atomic_write`` (unique temp name, removes only its own temp file), with an
+    error message naming the file."""
+    try:
+        safeio.atomic_write(path, data)
+    except OSError as e:
+        raise _write_error(path, e) from e
+
+
+def _parse_header(raw: bytes, path) -> tuple[dict, bytes]:
+    if len(raw) < 8:
+        raise DatasetError(f"dataset shard {path} is truncated ({len(raw)} bytes)")
+    n = int.from_bytes(raw[:8], "little")
+    if n > len(raw) - 8:
+        raise DatasetError(f"dataset shard {path} is truncated or corrupted (header of {n} bytes, "
+                           f"file of {len(raw)})")
+    try:
+        header = json.loads(raw[8:8 + n])
+    except ValueError as e:  # JSONDecodeError and UnicodeDecodeError
+        raise DatasetError(f"dataset shard {path} has a corrupted header ({e})") from e
+    if not isinstance(header, dict) or not isinstance(header.get("__metadata__", {}), dict):
+        raise DatasetError(f"dataset shard {path} has a corrupted header")
+    return header, raw[8 + n:]
+
+
+def _content_digest(header: dict, data: bytes) -> str:
+    """The digest ``safeio.save_safetensors`` records: canonical header without the digest,
+    then the data section (so ``safeio.read_safetensors_metadata`` verifies our shards too)."""
+    h = dict(header)
+    meta = dict(h.get("__metadata__") or {})
+    meta.pop(DIGEST_KEY, None)
+    if meta:
+        h["__metadata__"] = meta
+    else:
+        h.pop("__metadata__", None)
+    d = hashlib.sha256(json.dumps(h, sort_keys=True, separators=(",", ":")).encode())
+    d.update(data)
+    return d.hexdigest()
 
 
 def write_shard(path, arrays: dict) -> str:
-    """Atomically write ``arrays`` (str -> np.ndarray) as a safetensors file; returns sha256."""
+    """Atomically write ``arrays`` (str -> np.ndarray) as a safetensors file whose metadata
+    carries a content digest; returns the sha256 of the whole file."""
     from safetensors.numpy import save
     path = Path(path)
-    data = save({k: np.ascontiguousarray(v) for k, v in arrays.items()},
-                metadata={"format": FORMAT, "version": str(VERSION)})
-    _atomic_write_bytes(path, data)
-    return hashlib.sha256(data).hexdigest()
+    arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    meta = {"format": FORMAT, "version": str(VERSION)}
+    header, data = _parse_header(save(arrays, metadata=meta), path)
+    header["__metadata__"] = {**meta, DIGEST_KEY: _content_digest(header, data)}
+    # safetensors writes the metadata in hash-map order (it differs from call to call); a
+    # header with sorted keys makes a shard's bytes, hence its sha256, a function of its content
+    hj = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    hj += b" " * (-len(hj) % 8)
+    raw = len(hj).to_bytes(8, "little") + hj + data
+    _write_file(path, raw)
+    return hashlib.sha256(raw).hexdigest()
 
 
-def read_shard(path, sha256: str | None = None) -> dict:
-    """Read a shard, verifying its sha256 if given. Raises ``DatasetError`` naming the file."""
+# ----------------------------------------------------------------------------- reading files
+
+
+def _check_shard_arrays(path, sh: dict, image_size: int | None = None) -> None:
+    missing = [k for k in SHARD_KEYS if k not in sh]
+    if missing:
+        raise DatasetError(f"dataset shard {path} lacks the arrays {missing}")
+    n = len(sh["episode"])
+    want = {"top": (n, None, None, 3), "wrist": (n, None, None, 3), "state": (n, 6),
+            "actions_relative": (n, 5), "actions_absolute": (n, 6), "focus_xy": (n, 2, 2),
+            "object_pos": (n, None, 3), "object_yaw": (n, None), "episode": (n,), "step": (n,)}
+    if image_size is not None:
+        want["top"] = want["wrist"] = (n, image_size, image_size, 3)
+    for k, shape in want.items():
+        got = sh[k].shape
+        if len(got) != len(shape) or any(w is not None and g != w for g, w in zip(got, shape)):
+            raise DatasetError(f"dataset shard {path}: array {k} has shape {got}, expected "
+                               f"{tuple('*' if w is None else w for w in shape)}")
+    if sh["object_pos"].shape[1] != sh["object_yaw"].shape[1] or sh["top"].shape != sh["wrist"].shape:
+        raise DatasetError(f"dataset shard {path}: inconsistent shapes of object_pos/object_yaw "
+                           f"or top/wrist")
+
+
+def read_shard(path, sha256: str | None = None, verify: bool = True) -> dict:
+    """Read a shard. With ``verify`` the content digest in its metadata is checked (required for
+    version-2 shards; version-1 shards have none) and, if given, the file's ``sha256``.
+    Raises ``DatasetError`` naming the file."""
     from safetensors.numpy import load
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"dataset shard missing: {path}")
-    data = path.read_bytes()
-    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+    raw = path.read_bytes()
+    if verify and sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
         raise DatasetError(f"checksum mismatch for dataset shard {path} (truncated or corrupted; "
                            f"expected sha256 {sha256[:12]}...)")
+    header, data = _parse_header(raw, path)
+    meta = header.get("__metadata__") or {}
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{path} is not a {FORMAT} shard (format={meta.get('format')!r})")
+    if verify:
+        want = meta.get(DIGEST_KEY)
+        if want is None:
+            if meta.get("version") != "1":
+                raise DatasetError(f"dataset shard {path} (version {meta.get('version')!r}) has no "
+                                   f"content digest ({DIGEST_KEY}): corrupted")
+        elif _content_digest(header, data) != want:
+            raise DatasetError(f"checksum mismatch for dataset shard {path}: the file is corrupted "
+                               f"or truncated")
     try:
-        return load(data)
+        sh = load(raw)
     except Exception as e:  # safetensors raises its own error types
         raise DatasetError(f"cannot parse dataset shard {path}: {e}") from e
+    _check_shard_arrays(path, sh)
+    return sh
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _check_index(idx: dict, p: Path) -> None:
+    """Structure of an index (a digest shows integrity, not that the content makes sense)."""
+    def bad(msg):
+        raise DatasetError(f"dataset index {p}: {msg}")
+
+    if idx.get("format") != FORMAT:
+        bad(f"not a {FORMAT} index (format={idx.get('format')!r})")
+    if idx.get("version") not in READ_VERSIONS:
+        bad(f"unknown version {idx.get('version')!r} (this code reads versions {list(READ_VERSIONS)}; "
+            f"a newer one needs newer code)")
+    for k, typ in (("task", str), ("control", str), ("image_size", numbers.Integral),
+                   ("episodes", list), ("shards", list), ("failed_seeds", list)):
+        if not isinstance(idx.get(k), typ) or isinstance(idx.get(k), bool):
+            bad(f"missing or malformed {k!r}")
+    if idx["control"] not in ("relative", "absolute"):
+        bad(f"control {idx['control']!r} is not 'relative' or 'absolute'")
+    if idx["image_size"] < 1:
+        bad(f"image_size {idx['image_size']!r} < 1")
+    shards = {}
+    for s in idx["shards"]:
+        if not isinstance(s, dict) or not isinstance(s.get("file"), str):
+            bad(f"malformed shard entry {s!r}")
+        if not SHARD_RE.fullmatch(s["file"]):
+            bad(f"shard file {s['file']!r} is not a shard_NNNNN.safetensors name in the dataset directory")
+        if s["file"] in shards:
+            bad(f"shard {s['file']} listed twice")
+        if not (isinstance(s.get("sha256"), str) and len(s["sha256"]) == 64):
+            bad(f"shard {s['file']} has no sha256")
+        if not (isinstance(s.get("episodes"), list) and all(_is_int(i) for i in s["episodes"])):
+            bad(f"shard {s['file']} has a malformed episode list")
+        shards[s["file"]] = set(s["episodes"])
+    ids = set()
+    for e in idx["episodes"]:
+        if not isinstance(e, dict):
+            bad(f"malformed episode entry {e!r}")
+        for k, ok in (("id", _is_int), ("seed", _is_int), ("instruction", lambda v: isinstance(v, str)),
+                      ("length", lambda v: _is_int(v) and v >= 1), ("shard", lambda v: isinstance(v, str))):
+            if not ok(e.get(k)):
+                bad(f"episode entry {e!r} has a missing or malformed {k!r}")
+        if e["id"] in ids:
+            bad(f"episode id {e['id']} listed twice")
+        ids.add(e["id"])
+        if e["shard"] not in shards:
+            bad(f"episode {e['id']} names shard {e['shard']!r}, which the index does not list")
+        if e["id"] not in shards[e["shard"]]:
+            bad(f"episode {e['id']} is not among the episodes of its shard {e['shard']}")
 
 
 def read_index(root) -> dict:
-    """Load and validate ``root/index.json``."""
-    p = Path(root) / "index.json"
+    """Load, verify and validate ``root/index.json``.
+
+    A version-2 index must carry its ``sha256`` digest (``safeio.write_json``) and it must match;
+    a version-1 index (written before the digest existed) is accepted without one -- its shards
+    are still checked against the sha256 it lists -- and is rewritten with a digest when a
+    collection resumes it.  Raises ``DatasetError`` naming the file."""
+    p = Path(root) / INDEX
     if not p.is_file():
         raise DatasetError(f"dataset index missing: {p}")
     try:
-        idx = json.loads(p.read_text())
-    except Exception as e:
-        raise DatasetError(f"cannot parse dataset index {p}: {e}") from e
-    if idx.get("format") != FORMAT:
-        raise DatasetError(f"{p} is not a {FORMAT} index (format={idx.get('format')!r})")
+        idx = safeio.read_json(p, verify=True)
+    except safeio.IntegrityError as e:
+        try:  # succeeds only when the file parses and has no digest at all
+            idx = safeio.read_json(p)
+        except safeio.IntegrityError:
+            raise DatasetError(f"cannot read dataset index {p}: {e}") from e
+        if idx.get("format") == FORMAT and idx.get("version") != 1:
+            raise DatasetError(f"dataset index {p} (version {idx.get('version')!r}) has no sha256 "
+                               f"digest: it was edited or corrupted") from e
+    _check_index(idx, p)
     return idx
+
+
+def write_index(root, idx: dict) -> None:
+    """Write ``root/index.json`` atomically with its digest (``safeio.write_json``)."""
+    p = Path(root) / INDEX
+    try:
+        safeio.write_json(p, idx)
+    except OSError as e:
+        raise _write_error(p, e) from e
+
+
+# ----------------------------------------------------------------------------- writing datasets
+
+
+def inspect_dir(root) -> tuple[dict | None, list[str]]:
+    """``(index or None, leftovers)`` of a directory a collection may write to.
+
+    Fine: a missing or empty directory, or one holding only our ``index.json``, our shards
+    ``shard_NNNNN.safetensors`` and our temporary files.  Anything else (other files,
+    subdirectories, links, an index of another format or a corrupted one) raises
+    ``DatasetError`` naming the directory and the entries: nothing is ever deleted to make room.
+    ``leftovers`` are temporary files and unindexed shards of an interrupted earlier run (shards
+    are overwritten when the same shard is written again; temporary files are left alone)."""
+    root = Path(root)
+    if not root.exists():
+        return None, []
+    if not root.is_dir():
+        raise DatasetError(f"refusing to write a dataset to {root}: it exists and is not a directory")
+    names = sorted(os.listdir(root))
+    foreign = [n for n in names
+               if (root / n).is_symlink() or not (root / n).is_file()
+               or not (n == INDEX or SHARD_RE.fullmatch(n) or is_own_temp(n))]
+    if foreign:
+        shown = ", ".join(foreign[:20]) + (f" (and {len(foreign) - 20} more)" if len(foreign) > 20 else "")
+        raise DatasetError(f"refusing to write a dataset to {root}: it holds {shown}, which "
+                           f"sim.collect did not write (a dataset directory holds only {INDEX}, "
+                           f"shard_NNNNN.safetensors and their temporary files); use an empty or "
+                           f"new directory")
+    index = None
+    if INDEX in names:
+        try:
+            index = read_index(root)
+        except DatasetError as e:
+            raise DatasetError(f"refusing to write a dataset to {root}: {e}") from e
+    known = {s["file"] for s in index["shards"]} if index else set()
+    leftovers = [n for n in names if is_own_temp(n) or (SHARD_RE.fullmatch(n) and n not in known)]
+    return index, leftovers
+
+
+def check_resumable(root, index: dict, task: str, control: str, image_size: int,
+                    env_kwargs: dict | None) -> None:
+    """Raise ``DatasetError`` unless ``index`` was collected with these settings."""
+    for k, v in (("task", task), ("control", control), ("image_size", image_size),
+                 ("env_kwargs", env_kwargs or {})):
+        have = index.get(k, {} if k == "env_kwargs" else None)
+        if have != v:
+            raise DatasetError(f"cannot resume {Path(root) / INDEX}: it has {k}={have!r}, "
+                               f"requested {v!r}")
 
 
 class DemoWriter:
     """Append successful episodes (dicts from ``sim.run_episode``) to a dataset directory.
 
-    Episodes are buffered and written ``episodes_per_shard`` at a time (shard + index, both
-    atomic). Opening an existing directory resumes it: the index must match ``task`` and
-    ``control``; leftover temporary or unindexed shard files are deleted.
+    Episodes are buffered and written ``episodes_per_shard`` at a time (shard, then index, both
+    atomic: the index is the commit point).  A new directory gets an empty index at once.
+    Opening an existing dataset resumes it: the index must match ``task``, ``control``,
+    ``image_size`` and ``env_kwargs``.  A directory holding anything but our files is refused
+    (:func:`inspect_dir`); nothing is deleted.  The directory is locked (``flock``) while the
+    writer is open, so two collections cannot interleave; call :meth:`close` (or use ``with``).
     """
+
+    _lock_fd = None
 
     def __init__(self, root, task: str, control: str, image_size: int, fps: int,
                  episodes_per_shard: int = 25, env_kwargs: dict | None = None):
         from .env import ACTION_REPS, STATE_REP, task_spec
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
-        self.per_shard = int(episodes_per_shard)
+        if not _is_int(episodes_per_shard) or episodes_per_shard < 1:
+            raise ValueError(f"episodes_per_shard must be an integer >= 1, got {episodes_per_shard!r}")
+        if control not in ACTION_REPS:
+            raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
+        if not _is_int(image_size) or image_size < 1:
+            raise ValueError(f"image_size must be an integer >= 1, got {image_size!r}")
         spec = task_spec(task)
-        if (self.root / "index.json").exists():
-            self.index = read_index(self.root)
-            for k, v in (("task", spec.name), ("control", control), ("image_size", image_size),
-                         ("env_kwargs", env_kwargs or {})):
-                if self.index.get(k, {} if k == "env_kwargs" else None) != v:
-                    raise DatasetError(f"cannot resume {self.root / 'index.json'}: it has {k}="
-                                       f"{self.index[k]!r}, requested {v!r}")
-        else:
-            self.index = {"format": FORMAT, "version": VERSION, "task": spec.name,
-                          "gym_id": spec.gym_id, "control": control, "fps": fps,
-                          "image_size": image_size, "state_rep": STATE_REP,
-                          "action_reps": ACTION_REPS, "env_kwargs": env_kwargs or {},
-                          "episodes": [], "shards": [], "failed_seeds": []}
-        known = {s["file"] for s in self.index["shards"]}
-        for f in self.root.iterdir():
-            if f.name.endswith(".tmp") or (f.suffix == ".safetensors" and f.name not in known):
-                f.unlink()
+        self.root = Path(root)
+        self.per_shard = int(episodes_per_shard)
+        self.write_failed = False
+        self._lock_fd = None
+        inspect_dir(self.root)  # refuse a foreign directory before creating anything
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._lock()
+        try:
+            index, _ = inspect_dir(self.root)  # again, now that we hold the lock
+            if index is not None:
+                check_resumable(self.root, index, spec.name, control, image_size, env_kwargs)
+                self.index = index
+            else:
+                self.index = {"format": FORMAT, "version": VERSION, "task": spec.name,
+                              "gym_id": spec.gym_id, "control": control, "fps": fps,
+                              "image_size": image_size, "state_rep": STATE_REP,
+                              "action_reps": ACTION_REPS, "env_kwargs": env_kwargs or {},
+                              "episodes": [], "shards": [], "failed_seeds": []}
+                write_index(self.root, self.index)
+        except BaseException:
+            self.close()
+            raise
         self._buf: list[dict] = []
         self._failed: list[int] = []
+
+    def _lock(self) -> None:
+        import fcntl
+        fd = os.open(self.root, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise DatasetError(f"{self.root} is being written by another collection (it holds the "
+                               f"directory's lock); wait for it to finish or use another directory")
+        except OSError:  # pragma: no cover - file systems without flock: go on unlocked
+            pass
+        self._lock_fd = fd
+
+    def close(self) -> None:
+        """Release the directory lock (buffered episodes are not written: call flush first)."""
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor releases the flock
+            self._lock_fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        self.close()
+
+    def leftover_files(self) -> list[str]:
+        """Our temporary files and the shards the index does not name, in the directory now:
+        left by an interrupted run (or a shard whose index update failed); readers ignore them,
+        a later shard of the same name overwrites such a shard, and they may be deleted by hand
+        when no collection is running.  Nothing here deletes them."""
+        known = {s["file"] for s in self.index["shards"]}
+        return [n for n in sorted(os.listdir(self.root))
+                if is_own_temp(n) or (SHARD_RE.fullmatch(n) and n not in known)]
 
     @property
     def done_seeds(self) -> set:
@@ -154,30 +443,41 @@ class DemoWriter:
             self.flush()
 
     def flush(self) -> None:
-        """Write buffered episodes as one shard and update the index (no-op if empty)."""
+        """Write buffered episodes as one shard and update the index (no-op if empty).  On an
+        error nothing in memory changes and ``write_failed`` is set; what was committed
+        before stays intact (a shard written but not yet indexed is overwritten next time)."""
         if not self._buf and not self._failed:
             return
-        idx = self.index
-        if self._buf:
-            sid = len(idx["shards"])
-            name = f"shard_{sid:05d}.safetensors"
-            first = len(idx["episodes"])
-            arrays = {k: np.concatenate([e[k] for e in self._buf]) for k in STEP_KEYS}
-            arrays["episode"] = np.concatenate(
-                [np.full(e["length"], first + i, np.int64) for i, e in enumerate(self._buf)])
-            arrays["step"] = np.concatenate([np.arange(e["length"], dtype=np.int64)
-                                             for e in self._buf])
-            digest = write_shard(self.root / name, arrays)
-            ids = []
-            for i, e in enumerate(self._buf):
-                idx["episodes"].append({"id": first + i, "seed": int(e["seed"]),
-                                        "instruction": e["instruction"],
-                                        "length": int(e["length"]), "shard": name})
-                ids.append(first + i)
-            idx["shards"].append({"file": name, "sha256": digest,
-                                  "bytes": (self.root / name).stat().st_size, "episodes": ids})
-        idx["failed_seeds"] = sorted(set(idx["failed_seeds"]) | set(self._failed))
-        _atomic_write_bytes(self.root / "index.json", json.dumps(idx, indent=1).encode())
+        idx = copy.deepcopy(self.index)
+        try:
+            if self._buf:
+                known = {s["file"] for s in idx["shards"]}
+                sid = len(idx["shards"])
+                while f"shard_{sid:05d}.safetensors" in known:
+                    sid += 1
+                name = f"shard_{sid:05d}.safetensors"
+                first = max([e["id"] for e in idx["episodes"]], default=-1) + 1
+                arrays = {k: np.concatenate([e[k] for e in self._buf]) for k in STEP_KEYS}
+                arrays["episode"] = np.concatenate(
+                    [np.full(e["length"], first + i, np.int64) for i, e in enumerate(self._buf)])
+                arrays["step"] = np.concatenate([np.arange(e["length"], dtype=np.int64)
+                                                 for e in self._buf])
+                digest = write_shard(self.root / name, arrays)
+                ids = []
+                for i, e in enumerate(self._buf):
+                    idx["episodes"].append({"id": first + i, "seed": int(e["seed"]),
+                                            "instruction": e["instruction"],
+                                            "length": int(e["length"]), "shard": name})
+                    ids.append(first + i)
+                idx["shards"].append({"file": name, "sha256": digest,
+                                      "bytes": (self.root / name).stat().st_size, "episodes": ids})
+            idx["failed_seeds"] = sorted(set(idx["failed_seeds"]) | set(self._failed))
+            idx["version"] = VERSION
+            write_index(self.root, idx)
+        except BaseException:
+            self.write_failed = True
+            raise
+        self.index = idx
         self._buf, self._failed = [], []
 
 
@@ -191,7 +491,7 @@ class DemoDataset:
         data_fraction: keep the first ``ceil(fraction * E)`` episodes of each directory, ordered
             by seed (so 10% is a subset of 40% is a subset of 100%).
         obs_window: number of past frames in ``top``/``wrist`` (padded by repeating the first).
-        verify: check shard checksums (default True).
+        verify: check the shards' sha256 (from the index) and content digests (default True).
 
     ``ds[i]`` (one sample per stored frame, i in [0, len(ds))) returns a dict of numpy arrays:
     ``top``/``wrist`` (obs_window, H, W, 3) uint8, ``state`` (6,) float32 (current),
@@ -211,33 +511,49 @@ class DemoDataset:
                  data_fraction: float = 1.0, obs_window: int = 1, verify: bool = True):
         if control not in ("relative", "absolute"):
             raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
-        if not 0.0 < data_fraction <= 1.0:
-            raise ValueError(f"data_fraction must be in (0, 1], got {data_fraction}")
-        if horizon < 1 or obs_window < 1:
-            raise ValueError(f"horizon and obs_window must be >= 1, got {horizon}, {obs_window}")
+        if not (isinstance(data_fraction, numbers.Real) and not isinstance(data_fraction, bool)
+                and 0.0 < data_fraction <= 1.0):
+            raise ValueError(f"data_fraction must be a number in (0, 1], got {data_fraction!r}")
+        for name, v in (("horizon", horizon), ("obs_window", obs_window)):
+            if not _is_int(v) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         roots = [root] if isinstance(root, (str, os.PathLike)) else list(root)
+        if not roots:
+            raise ValueError("root: give at least one dataset directory")
         self.horizon, self.control, self.obs_window = int(horizon), control, int(obs_window)
         cols = {k: [] for k in STEP_KEYS}
         starts, lengths, instr, tasks, seeds = [], [], [], [], []
         n = 0
         self.indexes = []
+        image_size = None
         for r in roots:
             idx = read_index(r)
             self.indexes.append(idx)
+            if image_size is None:
+                image_size = (idx["image_size"], r)
+            elif idx["image_size"] != image_size[0]:
+                raise DatasetError(f"datasets of different image sizes cannot be read together: "
+                                   f"{Path(image_size[1]) / INDEX} has image_size={image_size[0]}, "
+                                   f"{Path(r) / INDEX} has image_size={idx['image_size']}")
             eps = sorted(idx["episodes"], key=lambda e: e["seed"])
             keep = eps[:max(1, math.ceil(data_fraction * len(eps)))] if eps else []
             keep_ids = {e["id"] for e in keep}
             by_shard = {}
             for s in idx["shards"]:
                 if keep_ids.intersection(s["episodes"]):
-                    by_shard[s["file"]] = read_shard(Path(r) / s["file"],
-                                                     s["sha256"] if verify else None)
+                    p = Path(r) / s["file"]
+                    sh = read_shard(p, s["sha256"], verify=verify)
+                    _check_shard_arrays(p, sh, idx["image_size"])
+                    by_shard[s["file"]] = sh
             for e in keep:
                 sh = by_shard[e["shard"]]
                 sel = np.nonzero(sh["episode"] == e["id"])[0]
                 if len(sel) != e["length"]:
                     raise DatasetError(f"{Path(r) / e['shard']}: episode {e['id']} has "
                                        f"{len(sel)} steps, index says {e['length']}")
+                if not np.array_equal(sh["step"][sel], np.arange(len(sel))):
+                    raise DatasetError(f"{Path(r) / e['shard']}: the steps of episode {e['id']} are "
+                                       f"not stored in order 0..{len(sel) - 1}")
                 for k in STEP_KEYS:
                     cols[k].append(sh[k][sel])
                 starts.append(n); lengths.append(e["length"]); n += e["length"]

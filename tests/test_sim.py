@@ -438,7 +438,9 @@ def test_interrupted_collection_is_safe_and_resumes(tmp_path, monkeypatch):
     s = sim.collect.collect("pick_place", 4, root, workers=1, episodes_per_shard=2,
                             progress=False)
     assert s["new_episodes"] == 2 and s["episodes"] == 4
-    assert not list(root.glob("*.tmp"))
+    # the dead run's temp file is not the rerun's to delete (it only removes its own): it is reported
+    assert [p.name for p in root.glob("*.tmp")] == ["shard_00001.safetensors.tmp"]
+    assert s["leftover_files"] == ["shard_00001.safetensors.tmp"]
     assert sorted(D.DemoDataset(root).seeds) == [0, 1, 2, 3]
     with pytest.raises(D.DatasetError, match="resume"):
         sim.collect.collect("pick_place", 4, root, control="absolute", workers=1,
