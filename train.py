@@ -299,6 +299,24 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
 # ----------------------------------------------------------------------------- resume
 
 
+def keep_metrics_until(path: Path, step: int) -> None:
+    """Rewrite ``metrics.jsonl`` (atomically) without the lines logged after ``step``, so a
+    resumed run's log has each step once."""
+    import safeio
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines()
+    keep = []
+    for line in lines:
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            pass  # a line cut by a kill
+    if len(keep) != len(lines):
+        safeio.atomic_write_text(path, "".join(x + "\n" for x in keep))
+
+
 def resume_or_build(cfg: Config, dataset, digest: str, device):
     """``(policy, optimizer state or None, step)``: the latest checkpoint of ``cfg.out`` when
     there is one (its policy directory holds the frozen backbone, so a copied run directory
@@ -397,6 +415,8 @@ def main(argv=None):
     from tqdm import tqdm
     per_rank = cfg.batch_size // world
     bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", file=sys.stderr, disable=not is_main())
+    if is_main():  # a killed run logged steps past its last checkpoint: drop them, they are redone
+        keep_metrics_until(out / "metrics.jsonl", start)
     metrics = open(out / "metrics.jsonl", "a") if is_main() else None
     t0 = time.time()
     policy.train()

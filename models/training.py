@@ -11,8 +11,8 @@ Layout of a run's checkpoint directory ``OUT/checkpoint``::
         manifest.json         # sizes + sha256 of optim.safetensors and state.json, written last
 
 A checkpoint is written into ``.step-NNNNNN.<random>.tmp`` and renamed to ``step-NNNNNN``;
-only then is ``latest.json`` switched to it, and only after that is the previous step
-directory (written by this module, named in the previous ``latest.json``) removed.  A kill at
+only then is ``latest.json`` switched to it, and only after that are the superseded step
+directories removed (only those whose manifest carries this module's format tag).  A kill at
 any point leaves ``latest.json`` naming a complete, verified checkpoint.  Non-finite tensors
 are refused before anything is written.
 """
@@ -35,6 +35,15 @@ __all__ = ["NonFiniteError", "check_finite_step", "save_training_state", "load_t
 
 CHECKPOINT_DIR = "checkpoint"
 LATEST = "latest.json"
+FORMAT = "equivla-training-checkpoint"
+
+
+def _is_ours(d: Path) -> bool:
+    """A step directory this module wrote (its manifest carries our format tag)."""
+    try:
+        return safeio.read_json(d / safeio.MANIFEST, verify=True).get("format") == FORMAT
+    except (OSError, ValueError):
+        return False
 
 
 class NonFiniteError(FloatingPointError):
@@ -93,12 +102,12 @@ def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: i
         safeio.save_safetensors(tmp / "optim.safetensors", flat)
         safeio.write_json(tmp / "state.json", {"step": int(step), "optim_scalars": scalars, "param_groups": groups,
                                                **state})
-        safeio.write_manifest(tmp, ["optim.safetensors", "state.json"], {"step": int(step)})
+        safeio.write_manifest(tmp, ["optim.safetensors", "state.json"], {"step": int(step), "format": FORMAT})
         final = root / name
         if final.exists():  # the same step saved again (a resumed run): only if it is ours
             if final == prev:
                 raise FileExistsError(f"{final} is the latest checkpoint; not overwriting it")
-            if not (final / safeio.MANIFEST).is_file():
+            if not _is_ours(final):
                 raise FileExistsError(f"{final} exists and is not a checkpoint of this trainer; move it away")
             shutil.rmtree(final)
         tmp.rename(final)
@@ -107,8 +116,11 @@ def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: i
             shutil.rmtree(tmp)
         raise
     safeio.write_json(root / LATEST, {"step": int(step), "dir": name})
-    if prev is not None and prev != final and (prev / safeio.MANIFEST).is_file():
-        shutil.rmtree(prev)  # the previous checkpoint, written by this function
+    # the previous checkpoint, and any step directory a killed run renamed into place but never
+    # made the latest: written by this function (format tag), superseded now
+    for d in sorted(root.glob("step-*")):
+        if d != final and d.is_dir() and _is_ours(d):
+            shutil.rmtree(d)
     return final
 
 

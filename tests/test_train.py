@@ -101,6 +101,8 @@ def test_kill_and_resume(shared):
     # only the latest step directory is kept; a killed writer's temporary directory is its own name
     steps = sorted(p.name for p in (out / "checkpoint").iterdir() if p.name.startswith("step-"))
     assert steps == [f"step-{killed_at + 2:06d}"]
+    logged = [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert logged == sorted(set(logged)) and logged[-1] == killed_at + 2  # each step logged once
 
 
 def test_torchrun_two_processes(shared):
