@@ -165,6 +165,22 @@ def parse_args(argv=None) -> Config:
         p.error(msg)
 
 
+def check_paths(cfg: Config) -> None:
+    """The run's paths, checked before minutes of collection and pretraining start."""
+    import safeio
+    from models.training import latest_checkpoint
+    for flag, p in (("--out", cfg.out), ("--data-dir", cfg.data_dir), ("--cache-dir", cfg.cache_dir)):
+        if Path(p).exists() and not Path(p).is_dir():
+            raise SystemExit(f"{flag} {p} is a file, not a directory")
+    if Path(cfg.backbone).is_dir():
+        raise SystemExit(f"--backbone {cfg.backbone} is a directory, not a .safetensors file")
+    try:
+        if cfg.resume and latest_checkpoint(cfg.out) is None:
+            raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")
+    except safeio.IntegrityError as e:
+        raise SystemExit(f"checkpoint of {cfg.out} is unusable: {e}")
+
+
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -379,6 +395,7 @@ def main(argv=None):
         raise SystemExit(f"--device {cfg.device!r}: {e}")
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
+    check_paths(cfg)
     run_cfg = dataclasses.asdict(cfg)
     if is_main():
         out.mkdir(parents=True, exist_ok=True)

@@ -100,7 +100,8 @@ class PolicyConfig:
         if self.focus_relative and not self.focus_aux:
             raise ValueError("focus_relative needs focus_aux (it feeds the focus head's prediction)")
         if self.focus_aux and not self.keypoints:
-            raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints)")
+            raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints); with keypoints=0 "
+                             "switch it off (train.py: --no-focus-aux --no-focus-relative)")
 
 
 def _is_int(v) -> bool:

@@ -294,15 +294,18 @@ def main(argv=None) -> int:
         ap.error(f"--scenes must be >= 0, got {args.scenes}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    from sim.data import DemoDataset
-    ds = DemoDataset(args.data)
+    from sim.data import DatasetError, DemoDataset
+    try:
+        ds = DemoDataset(args.data)
+        ho = DemoDataset(args.eval_data) if args.eval_data else None
+    except (DatasetError, ValueError) as e:
+        ap.error(f"--data / --eval-data: {e}")
     t0 = time.time()
     frames = pretrain_frames(ds, args.scenes, seed=args.seed)
     print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes; "
           f"the scenes took {time.time() - t0:.1f} s)")
     ev = None
     if args.eval_data:  # the first frame of every held-out episode: the gripper is away from the block
-        ho = DemoDataset(args.eval_data)
         fe = np.asarray(ho.frame_episode)
         first = np.r_[True, fe[1:] != fe[:-1]]
         ev = dict(top=ho.top[first], wrist=ho.wrist[first], focus_xy=ho.focus_xy[first],
