@@ -169,11 +169,20 @@ def check_paths(cfg: Config) -> None:
     """The run's paths, checked before minutes of collection and pretraining start."""
     import safeio
     from models.training import latest_checkpoint
-    for flag, p in (("--out", cfg.out), ("--data-dir", cfg.data_dir), ("--cache-dir", cfg.cache_dir)):
-        if Path(p).exists() and not Path(p).is_dir():
-            raise SystemExit(f"{flag} {p} is a file, not a directory")
+    for flag, p in (("--out", cfg.out), ("--data-dir", cfg.data_dir), ("--cache-dir", cfg.cache_dir),
+                    ("--backbone", str(Path(cfg.backbone).parent))):
+        q = Path(p)
+        while not q.exists() and q != q.parent:  # the nearest existing ancestor must be a directory
+            q = q.parent
+        if not q.is_dir():
+            raise SystemExit(f"{flag} {p}: {q} is a file, not a directory")
     if Path(cfg.backbone).is_dir():
         raise SystemExit(f"--backbone {cfg.backbone} is a directory, not a .safetensors file")
+    if Path(cfg.backbone).is_file():
+        try:
+            safeio.read_safetensors_metadata(cfg.backbone)
+        except safeio.IntegrityError as e:
+            raise SystemExit(f"--backbone: {e}")
     try:
         if cfg.resume and latest_checkpoint(cfg.out) is None:
             raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")

@@ -93,7 +93,7 @@ class PolicyConfig:
             raise ValueError(f"n_action_steps={self.n_action_steps} must be <= horizon={self.horizon} "
                              f"(a chunk has only horizon actions)")
         if self.fields % self.heads:
-            raise ValueError(f"fields={self.fields} must be divisible by heads={self.heads} "
+            raise ValueError(f"heads={self.heads} must divide fields={self.fields} "
                              f"(each attention head owns whole regular fields)")
         if self.focus_oracle and not self.focus_relative:
             raise ValueError("focus_oracle needs focus_relative (it replaces the prediction that feature uses)")

@@ -288,7 +288,7 @@ def test_loaded_normaliser_statistics_are_checked(tmp_path):
     (["--batch-size", "0"], "--batch-size 0"), (["--group-order", "0"], "--group-order 0"),
     (["--tasks", "fly"], "unknown task 'fly'"), (["--variant", "gr00t"], "--variant 'gr00t'"),
     (["--horizon", "4"], "must be <= horizon=4"), (["--lr", "nan"], "--lr nan"), (["--data-fraction", "0"], "--data-fraction 0"),
-    (["--heads", "3"], "divisible by heads=3"), (["--keypoints", "0"], "focus_aux needs keypoints"),
+    (["--heads", "3"], "--heads 3 must divide fields=16"), (["--keypoints", "0"], "focus_aux needs keypoints"),
     (["--start-radius", "5"], "--start-radius 5"), (["--eval-workers", "0"], "--eval-workers 0"),
     (["--control", "velocity"], "--control 'velocity'"),
 ])
