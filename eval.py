@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -27,28 +26,10 @@ import torch
 
 
 def load_policy(run: str | Path, device="cpu"):
-    """The policy of a run directory (``RUN/policy``, or the latest checkpoint's of a run that
-    was stopped before its end) or of a policy directory itself -- always through
-    :func:`models.from_pretrained`, every file verified, nothing outside the directory read."""
-    import safeio
-    from models import from_pretrained
-    from models.training import latest_checkpoint
-
-    run = Path(run)
+    """The policy of a run (:func:`models.training.policy_of_run`); errors exit naming the run."""
+    from models.training import policy_of_run
     try:
-        if (run / "policy").is_dir():
-            d = run / "policy"
-        elif (run / "checkpoint").is_dir():
-            d = latest_checkpoint(run)
-            if d is None:
-                raise FileNotFoundError(f"{run / 'checkpoint'} holds no finished checkpoint")
-            d = d / "policy"
-        elif (run / "config.json").is_file() and (run / safeio.MANIFEST).is_file():
-            d = run
-        else:
-            raise FileNotFoundError(f"{run} is not a training run directory (no policy/ or checkpoint/) "
-                                    f"nor a policy directory")
-        pol = from_pretrained(d, device=device)
+        pol = policy_of_run(run, device=device)
     except (OSError, ValueError) as e:
         raise SystemExit(f"cannot load the policy of {run}: {e}")
     pol.run_config = pol.run_config.get("run", {})
@@ -64,6 +45,20 @@ def run_tasks(policy, tasks_arg):
 
 
 # ----------------------------------------------------------------------------- subcommands
+
+
+def save_videos(frames: dict, out: Path):
+    """Write each episode's top-camera frames (``{scene seed: [uint8 (H, W, 3)]}``) as an
+    animated GIF ``out/seed<scene seed>.gif`` (Pillow, via matplotlib's dependency)."""
+    import safeio
+    from PIL import Image
+
+    out.mkdir(parents=True, exist_ok=True)
+    for seed, fr in frames.items():
+        imgs = [Image.fromarray(f).resize((f.shape[1] * 3, f.shape[0] * 3), Image.NEAREST) for f in fr]
+        safeio.atomic_write(out / f"seed{seed}.gif",
+                            lambda p: imgs[0].save(p, format="GIF", save_all=True, append_images=imgs[1:],
+                                                   duration=100, loop=0))
 
 
 def _evaluate(pol, a, tasks, rotation_deg: float, env_kwargs: dict) -> dict:

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from models import ACTION_REPS, Policy, PolicyConfig, validate_config
+from models import Policy, PolicyConfig, validate_config
 
 # ----------------------------------------------------------------------------- config
 
@@ -46,10 +46,7 @@ def opt(default, help: str):
 
 @dataclass
 class Config:
-    variant: str = opt("equivla", "policy variant: baseline | equiactor | equivla")
-    group_order: int = opt(8, "u of the rotation group C_u")
     tasks: str = opt("place", "comma-separated task names, or 'all' (place, pick_place, stack, align)")
-    control: str = opt("relative", "action parameterisation: relative | absolute")
     data_fraction: float = opt(1.0, "fraction of the demos of each task used (sample-efficiency runs), in (0, 1]")
     episodes: int = opt(100, "demonstrations collected per task when missing")
     data_dir: str = opt("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
@@ -70,19 +67,10 @@ class Config:
     bf16: bool = opt(False, "bf16 autocast (measured slower than fp32 for these small models on CPU)")
     ckpt_every: int = opt(250, "checkpoint every N steps (and at the end)")
     log_every: int = opt(25, "log a metrics line every N steps")
-    # model
-    horizon: int = opt(16, "action chunk length H")
-    n_action_steps: int = opt(8, "actions executed per chunk before re-planning (1..horizon)")
-    flow_steps: int = opt(8, "Euler steps of the flow-matching sampler")
-    fields: int = opt(16, "regular fields (width / u) of the action head")
-    depth: int = opt(4, "action-head blocks")
-    heads: int = opt(4, "attention heads (must divide fields)")
-    keypoints: int = opt(8, "spatial-softmax keypoint channels (0 = none; see models.perceptor)")
-    focus_aux: bool = opt(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
     focus_weight: float = opt(1.0, "weight of that loss (models.policy.Policy.forward)")
-    focus_relative: bool = opt(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
-    focus_oracle: bool = opt(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
     focus_near: float = opt(0.05, "metres: down-weight focus points the gripper is at (0 = off)")
+    # the policy's architecture: every field of models.PolicyConfig is a flag of the same name
+    policy: PolicyConfig = field(default_factory=PolicyConfig, metadata={"help": "the policy (models.PolicyConfig)"})
     # training-distribution restriction (rotation-generalisation experiment)
     narrow: bool = opt(False, "demos from a narrow scene distribution: objects in the half disk x > 0 "
                               "(sector -90..90 deg) with yaws in -20..20 deg")
@@ -103,21 +91,15 @@ class Config:
                 sim.task_spec(t)
             except ValueError as e:
                 raise ValueError(f"tasks={self.tasks!r}: {e}") from None
-        self.policy_config()  # every policy setting is validated here, before any long work
+        if isinstance(self.policy, dict):  # from a saved config.json
+            self.policy = PolicyConfig(**self.policy)
+        if not isinstance(self.policy, PolicyConfig):
+            raise ValueError(f"policy must be a PolicyConfig, got {type(self.policy).__name__}")
 
     def task_list(self) -> list[str]:
         import sim
         names = list(sim.TASK_SPECS) if self.tasks == "all" else [t.strip() for t in self.tasks.split(",") if t.strip()]
         return [sim.task_spec(t).name for t in names]  # short names, e.g. "pick_place"
-
-    def policy_config(self, backbone: dict | None = None) -> PolicyConfig:
-        """The :class:`models.PolicyConfig` this run builds (validated in its ``__post_init__``)."""
-        return PolicyConfig(variant=self.variant, group_order=self.group_order, control=self.control,
-                            horizon=self.horizon, fields=self.fields, depth=self.depth, heads=self.heads,
-                            flow_steps=self.flow_steps, n_action_steps=self.n_action_steps,
-                            action_rep=ACTION_REPS[self.control] if self.control in ACTION_REPS else "?",
-                            keypoints=self.keypoints, focus_aux=self.focus_aux, focus_relative=self.focus_relative,
-                            focus_oracle=self.focus_oracle, backbone=backbone or {})
 
     def scene_kwargs(self, narrow: bool | None = None) -> dict:
         """``TabletopEnv`` kwargs of the run's scenes (``sim.env.scene_kwargs``)."""
@@ -136,32 +118,49 @@ TRAIN_RULES = {
     "start_radius": ("real", (0.0, 0.2)), "eval_episodes": ("int", (0, None)), "eval_workers": ("int", (1, 64)),
     "eval_seed": ("int", (0, 2**31 - 1)),
 }
-ARCH_KEYS = ("variant", "group_order", "control", "horizon", "fields", "depth", "heads", "tasks")
+ARCH_KEYS = ("tasks",)  # run settings a checkpoint must share (beside every policy setting)
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     pass
 
 
-def parse_args(argv=None) -> Config:
-    """The command line, generated from :class:`Config` (one flag per field, its help text and
-    default); any invalid value exits with a message naming the flag before any work starts."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
+def _flag_fields():
+    """``(name, field, owner)`` of every command-line flag: the training config's fields and,
+    under the same names, the policy config's (``policy.backbone`` is set when building)."""
     for f in dataclasses.fields(Config):
-        name = "--" + f.name.replace("_", "-")
+        if f.name != "policy":
+            yield f.name, f, "run"
+    for f in dataclasses.fields(PolicyConfig):
+        if f.name != "backbone":
+            yield f.name, f, "policy"
+
+
+def parse_args(argv=None) -> Config:
+    """The command line, generated from :class:`Config` and :class:`models.PolicyConfig` (one
+    flag per field, its help text and default); any invalid value exits with a message naming
+    the flag before any work starts."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
+    groups = {"run": p.add_argument_group("training run"), "policy": p.add_argument_group("policy (models.PolicyConfig)")}
+    for name, f, owner in _flag_fields():
+        flag = "--" + name.replace("_", "-")
         help_ = f.metadata["help"].replace("%", "%%")
         if f.type in ("bool", bool):
-            p.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+            groups[owner].add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
         else:
-            typ = {"int": int, "float": float, "str": str}.get(f.type, type(f.default))
-            p.add_argument(name, type=typ, default=f.default, help=help_)
+            typ = {"int": int, "float": float, "str": str}[f.type]
+            groups[owner].add_argument(flag, type=typ, default=f.default, help=help_)
     args = vars(p.parse_args(argv))
+    policy_names = {name for name, _, owner in _flag_fields() if owner == "policy"}  # not "backbone": a run path
     try:
-        return Config(**args)
+        pc = PolicyConfig(**{k: v for k, v in args.items() if k in policy_names})
+        return Config(policy=pc, **{k: v for k, v in args.items() if k not in policy_names})
     except ValueError as e:
         msg = str(e)
-        for f in dataclasses.fields(Config):  # name the flag as the user typed it
-            msg = msg.replace(f"{f.name}=", f"--{f.name.replace('_', '-')} ", 1) if msg.startswith(f.name + "=") else msg
+        for name, _, _ in _flag_fields():  # name the flag as the user typed it
+            if msg.startswith(name + "="):
+                msg = msg.replace(f"{name}=", f"--{name.replace('_', '-')} ", 1)
+                break
         p.error(msg)
 
 
@@ -214,7 +213,7 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     kw = cfg.scene_kwargs()
     dirs = []
     for t in tasks:
-        d = Path(cfg.data_dir) / f"{t}-{cfg.control}{'-narrow' if cfg.narrow else ''}"
+        d = Path(cfg.data_dir) / f"{t}-{cfg.policy.control}{'-narrow' if cfg.narrow else ''}"
         dirs.append(d)
         if is_main():
             have = 0
@@ -228,7 +227,7 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
                                      f"{kw}: pass --data-dir elsewhere to collect a matching one")
             if have < cfg.episodes:
                 log(f"collecting {cfg.episodes} demos of {t} into {d} ...")
-                summary = collect(t, cfg.episodes, d, control=cfg.control, env_kwargs=kw)
+                summary = collect(t, cfg.episodes, d, control=cfg.policy.control, env_kwargs=kw)
                 log(json.dumps(summary))
     if dist.is_initialized():
         dist.barrier()
@@ -251,13 +250,14 @@ def ensure_backbone(cfg: Config, dataset):
     anywhere (``sim.collect.scene_frames``, seeds 500000+), so that grounding finds the objects
     rather than the gripper (the demos' gripper sits on the object in most frames)."""
     from models.backbone import Backbone
-    from models.pretrain import pretrain_backbone, pretrain_frames
+    from models.pretrain import pretrain_backbone
+    from sim.collect import pretraining_frames
 
     path = Path(cfg.backbone)
     if is_main() and not path.exists():
         log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
         t0 = time.time()
-        frames = pretrain_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
+        frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
         log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
         bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log)
         bb.save(path)
@@ -281,8 +281,8 @@ def feature_cache(cfg: Config, policy, dataset, digest: str) -> dict[str, torch.
     h = hashlib.sha256()
     h.update(policy.backbone.fingerprint().encode())
     h.update(digest.encode())
-    kind = "fa" if cfg.variant == "equivla" else "plain"
-    h.update(f"{kind}:{cfg.group_order if kind == 'fa' else 0}:{cfg.data_fraction}:{policy.config.mask_top}".encode())
+    kind = "fa" if cfg.policy.variant == "equivla" else "plain"
+    h.update(f"{kind}:{cfg.policy.group_order if kind == 'fa' else 0}:{cfg.data_fraction}:{policy.config.mask_top}".encode())
     path = Path(cfg.cache_dir) / f"features-{h.hexdigest()[:20]}.safetensors"
     if is_main() and not path.exists():
         from tqdm import tqdm
@@ -358,46 +358,134 @@ def resume_or_build(cfg: Config, dataset, digest: str, device):
         if cfg.resume:
             raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")
         backbone = ensure_backbone(cfg, dataset)
-        policy = Policy(cfg.policy_config(backbone.config()), backbone)
+        policy = Policy(dataclasses.replace(cfg.policy, backbone=backbone.config()), backbone)
         policy.fit_normalizer(dataset.state, dataset.actions)
         return policy, None, 0
     policy, optim_state, state = got
     old = policy.run_config.get("run", {})
     bad = [f"{k}: checkpoint has {old.get(k)!r}, this run asks for {getattr(cfg, k)!r}"
            for k in ARCH_KEYS if old.get(k) != getattr(cfg, k)]
-    now = dataclasses.asdict(cfg.policy_config(policy.config.backbone))
+    now = dataclasses.asdict(dataclasses.replace(cfg.policy, backbone=policy.config.backbone))
     saved = dataclasses.asdict(policy.config)
     bad += [f"policy {k}: checkpoint has {saved[k]!r}, this run builds {now[k]!r}" for k in now if saved[k] != now[k]]
     if bad:
         raise SystemExit(f"refusing to resume from {Path(cfg.out) / 'checkpoint'}: incompatible configuration\n  "
                          + "\n  ".join(bad))
     if state.get("data_digest") not in (None, digest):
-        log(f"warning: the datasets differ from those this checkpoint was trained on (recollected?); "
-            f"continuing on the current ones")
+        log("warning: the datasets differ from those this checkpoint was trained on (recollected?); "
+            "continuing on the current ones")
     return policy, optim_state, int(state["step"])
 
 
 # ----------------------------------------------------------------------------- main
 
 
+def setup_distributed(cfg: Config) -> tuple[bool, int, int]:
+    """DDP when torchrun's environment is set (gloo on CPU, nccl on CUDA): ``(ddp, rank, world)``."""
+    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
+    if not ddp:
+        return False, 0, 1
+    dist.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    if cfg.device.startswith("cuda"):
+        cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        torch.cuda.set_device(cfg.device)
+    torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
+    if cfg.batch_size % world:
+        raise SystemExit(f"--batch-size {cfg.batch_size} must be divisible by the number of processes {world}")
+    return True, rank, world
+
+
+def lr_at(cfg: Config, step: int) -> float:
+    """Linear warmup for ``warmup`` steps, then cosine decay to 0 at ``steps``."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
+
+
+def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, digest: str, run_cfg: dict,
+               rank: int, world: int, device) -> None:
+    """Steps ``start .. steps``: seeded batches, flow-matching loss, clipped AdamW step (never a
+    non-finite one), a metrics line every ``log_every`` steps, a checkpoint every ``ckpt_every``."""
+    from tqdm import tqdm
+
+    from models.training import NonFiniteError, check_finite_step, save_training_state
+    out, per_rank, trainable = Path(cfg.out), cfg.batch_size // world, [p for p in policy.parameters() if p.requires_grad]
+    if is_main():  # a killed run logged steps past its last checkpoint: drop them, they are redone
+        keep_metrics_until(out / "metrics.jsonl", start)
+    metrics = open(out / "metrics.jsonl", "a") if is_main() else None
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", file=sys.stderr, disable=not is_main())
+    t0 = time.time()
+    policy.train()
+    try:
+        for step in range(start, cfg.steps):
+            # every rank draws the same global batch from (seed, step), then takes its slice:
+            # identical semantics for any number of processes, and exact resumption.
+            rng = np.random.default_rng([cfg.seed, step])
+            idx = rng.integers(0, len(dataset), size=cfg.batch_size)[rank * per_rank:(rank + 1) * per_rank]
+            batch = make_batch(dataset, feats, idx, device)
+            for gr in opt.param_groups:
+                gr["lr"] = lr_at(cfg, step)
+            torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+                loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight,
+                                   focus_near=cfg.focus_near)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+            try:  # a NaN/inf step is never taken and never checkpointed (every rank sees the same gnorm)
+                check_finite_step(step + 1, loss, gnorm)
+            except NonFiniteError as e:
+                raise SystemExit(str(e))
+            opt.step()
+            done = step + 1
+            bar.update(1)
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                lval = loss.detach()
+                if dist.is_initialized():
+                    dist.all_reduce(lval, op=dist.ReduceOp.AVG)
+                bar.set_postfix(loss=f"{float(lval):.4f}")
+                if metrics:
+                    extra = {k: v for k, v in info.items() if k != "loss"}  # e.g. focus_loss (this rank)
+                    metrics.write(json.dumps({"step": done, "loss": float(lval), "grad_norm": float(gnorm),
+                                              "lr": lr_at(cfg, step), "time": round(time.time() - t0, 2), **extra})
+                                  + "\n")
+                    metrics.flush()
+            if (done % cfg.ckpt_every == 0 or done == cfg.steps) and is_main():
+                try:  # refuses non-finite weights: the previous checkpoint stays the latest
+                    save_training_state(out, policy, opt, done, {"data_digest": digest}, run_cfg)
+                except (NonFiniteError, ValueError) as e:
+                    raise SystemExit(f"checkpoint of step {done} not written: {e}")
+    finally:
+        bar.close()
+        if metrics:
+            metrics.close()
+
+
+def final_evaluation(cfg: Config, policy, tasks: list[str], device) -> dict:
+    """Seeded episodes on evaluation scenes no demonstration used (``sim.rollout``), printed
+    and saved as ``OUT/eval.json``."""
+    import safeio
+    from sim.rollout import evaluate
+    policy.eval()
+    res = evaluate(policy, tasks, cfg.eval_episodes, seed=cfg.eval_seed, workers=cfg.eval_workers,
+                   device=device, env_kwargs=cfg.scene_kwargs(narrow=False), progress=True)
+    safeio.write_json(Path(cfg.out) / "eval.json", res, digest=False)
+    for t, r in res["tasks"].items():
+        log(f"success {t}: {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} "
+            f"(95% CI {r['ci95'][0]:.2f}-{r['ci95'][1]:.2f}; scene seeds {r['seed_base']}.., noise seed {r['seed']})")
+    log(f"overall success rate: {res['success_rate']:.3f} ({res['successes']}/{res['episodes']}, "
+        f"95% CI {res['ci95'][0]:.3f}-{res['ci95'][1]:.3f})")
+    return res
+
+
 def main(argv=None):
     cfg = parse_args(argv)
     import safeio
-    from models.training import NonFiniteError, check_finite_step, save_training_state
+    import sim
+    from models.training import StageLog
 
-    t_start = time.time()
-    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
-    if ddp:
-        dist.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
-        rank, world = dist.get_rank(), dist.get_world_size()
-        if cfg.device.startswith("cuda"):
-            cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-            torch.cuda.set_device(cfg.device)
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
-    else:
-        rank, world = 0, 1
-    if cfg.batch_size % world:
-        raise SystemExit(f"--batch-size {cfg.batch_size} must be divisible by the number of processes {world}")
+    ddp, rank, world = setup_distributed(cfg)
     try:
         device = torch.device(cfg.device)
     except RuntimeError as e:
@@ -410,100 +498,42 @@ def main(argv=None):
         out.mkdir(parents=True, exist_ok=True)
         safeio.write_json(out / "config.json", {"config": run_cfg})
         log("config: " + json.dumps(run_cfg))
+    stages = StageLog(out, enabled=is_main())
 
-    # --- data
-    import sim
-    tasks = cfg.task_list()
-    dirs = ensure_data(cfg, tasks)
-    dataset = sim.data.DemoDataset([str(d) for d in dirs], horizon=cfg.horizon, control=cfg.control,
-                                   data_fraction=cfg.data_fraction)
-    digest = data_digest(dirs)
-    log(f"data: {dataset.num_episodes} episodes, {len(dataset)} samples from {', '.join(tasks)}")
-
-    # --- the policy (new on the frozen backbone, or resumed with the checkpoint's backbone)
-    policy, optim_state, start = resume_or_build(cfg, dataset, digest, device)
-    feats = feature_cache(cfg, policy, dataset, digest)
+    with stages.stage("data"):
+        tasks = cfg.task_list()
+        dirs = ensure_data(cfg, tasks)
+        dataset = sim.data.DemoDataset([str(d) for d in dirs], horizon=cfg.policy.horizon,
+                                       control=cfg.policy.control, data_fraction=cfg.data_fraction)
+        digest = data_digest(dirs)
+        log(f"data: {dataset.num_episodes} episodes, {len(dataset)} samples from {', '.join(tasks)}")
+    with stages.stage("backbone"):  # new on the frozen backbone, or resumed with the checkpoint's backbone
+        policy, optim_state, start = resume_or_build(cfg, dataset, digest, device)
+    with stages.stage("cache"):
+        feats = feature_cache(cfg, policy, dataset, digest)
     policy.to(device)
     trainable = [p for p in policy.parameters() if p.requires_grad]
-    log(f"policy {cfg.variant} C_{cfg.group_order}: {sum(p.numel() for p in trainable):,} trainable parameters")
+    log(f"policy {cfg.policy.variant} C_{cfg.policy.group_order}: {sum(p.numel() for p in trainable):,} "
+        f"trainable parameters")
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if optim_state is not None:
         opt.load_state_dict(optim_state)
         log(f"resumed from {out / 'checkpoint'} at step {start}")
     model = torch.nn.parallel.DistributedDataParallel(policy) if ddp else policy
 
-    def lr_at(step):
-        if step < cfg.warmup:
-            return cfg.lr * (step + 1) / cfg.warmup
-        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
-
-    # --- loop
-    from tqdm import tqdm
-    per_rank = cfg.batch_size // world
-    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", file=sys.stderr, disable=not is_main())
-    if is_main():  # a killed run logged steps past its last checkpoint: drop them, they are redone
-        keep_metrics_until(out / "metrics.jsonl", start)
-    metrics = open(out / "metrics.jsonl", "a") if is_main() else None
-    t0 = time.time()
-    policy.train()
-    for step in range(start, cfg.steps):
-        # every rank draws the same global batch from (seed, step), then takes its slice:
-        # identical semantics for any number of processes, and exact resumption.
-        rng = np.random.default_rng([cfg.seed, step])
-        idx = rng.integers(0, len(dataset), size=cfg.batch_size)[rank * per_rank:(rank + 1) * per_rank]
-        batch = make_batch(dataset, feats, idx, device)
-        for gr in opt.param_groups:
-            gr["lr"] = lr_at(step)
-        torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight,
-                               focus_near=cfg.focus_near)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
-        try:  # a NaN/inf step is never taken and never checkpointed (every rank sees the same gnorm)
-            check_finite_step(step + 1, loss, gnorm)
-        except NonFiniteError as e:
-            bar.close()
-            raise SystemExit(str(e))
-        opt.step()
-        done = step + 1
-        bar.update(1)
-        if done % cfg.log_every == 0 or done == cfg.steps:
-            lval = loss.detach()
-            if ddp:
-                dist.all_reduce(lval, op=dist.ReduceOp.AVG)
-            bar.set_postfix(loss=f"{float(lval):.4f}")
-            if metrics:
-                extra = {k: v for k, v in info.items() if k != "loss"}  # e.g. focus_loss (this rank)
-                metrics.write(json.dumps({"step": done, "loss": float(lval), "grad_norm": float(gnorm),
-                                          "lr": lr_at(step), "time": round(time.time() - t0, 2), **extra}) + "\n")
-                metrics.flush()
-        if (done % cfg.ckpt_every == 0 or done == cfg.steps) and is_main():
-            try:  # refuses non-finite weights: the previous checkpoint stays the latest
-                save_training_state(out, policy, opt, done, {"data_digest": digest}, run_cfg)
-            except (NonFiniteError, ValueError) as e:
-                raise SystemExit(f"checkpoint of step {done} not written: {e}")
-    bar.close()
-    train_seconds = time.time() - t0
-    if metrics:
-        metrics.close()
+    with stages.stage("train", steps=cfg.steps - start):
+        train_loop(cfg, model, policy, opt, dataset, feats, start, digest, run_cfg, rank, world, device)
     if is_main():
-        policy.save_pretrained(out / "policy", extra={"run": run_cfg})
-        log(f"trained {cfg.steps - start} steps in {train_seconds:.0f}s -> {out / 'policy'}")
-
-    # --- seeded evaluation on scenes no demonstration used
-    if is_main() and cfg.eval_episodes > 0:
-        from sim.rollout import evaluate
-        policy.eval()
-        res = evaluate(policy, tasks, cfg.eval_episodes, seed=cfg.eval_seed, workers=cfg.eval_workers,
-                       device=device, env_kwargs=cfg.scene_kwargs(narrow=False), progress=True)
-        safeio.write_json(out / "eval.json", res, digest=False)
-        for t, r in res["tasks"].items():
-            log(f"success {t}: {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} "
-                f"(95% CI {r['ci95'][0]:.2f}-{r['ci95'][1]:.2f}; scene seeds {r['seed_base']}.., noise seed {r['seed']})")
-        log(f"overall success rate: {res['success_rate']:.3f} ({res['successes']}/{res['episodes']})")
-    log(f"total wall time {time.time() - t_start:.0f}s")
+        with stages.stage("save"):
+            policy.save_pretrained(out / "policy", extra={"run": run_cfg})
+        log(f"trained {cfg.steps - start} steps in {stages.rows[-2]['seconds']:.0f}s -> {out / 'policy'}")
+        if cfg.eval_episodes > 0:
+            with stages.stage("evaluate", episodes=cfg.eval_episodes * len(tasks)) as info:
+                res = final_evaluation(cfg, policy, tasks, device)
+                info["success_rate"] = res["success_rate"]
+        log(stages.table())
+        stages.event(event="total", seconds=round(stages.elapsed(), 2))
+        log(f"total wall time {stages.elapsed():.0f}s")
     if ddp:
         # every rank waits here for the writer (rank 0 saves and evaluates alone): a rank that tears
         # its gloo group down while its peer is still busy can abort at exit

@@ -1,9 +1,9 @@
 """End-to-end cost of the three variants (issue 6, part 4): control-step latency, training
 throughput and peak training memory, measured side by side in one run.
 
-    python bench/bench_e2e.py                       # C_4 / C_8 / C_16, 2 threads (about 3 min)
-    python bench/bench_e2e.py --quick               # tiny smoke run
-    python bench/bench_e2e.py --bf16                # also bf16 autocast ratios
+    python3 -m bench.bench_e2e                       # C_4 / C_8 / C_16, 2 threads (about 3 min)
+    python3 -m bench.bench_e2e --quick               # tiny smoke run
+    python3 -m bench.bench_e2e --bf16                # also bf16 autocast ratios
 
 Prints JSON lines (one per measurement, then a ``summary`` line with the issue's targets):
 
@@ -33,12 +33,10 @@ import subprocess
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
 import numpy as np
 import torch
 
-from bench.bench_models import _obs
+from bench.common import observations as _obs
 from models.backbone import Backbone
 from models.policy import build_policy
 
@@ -184,8 +182,10 @@ def memory_child(variant, batch, noise_samples):
 def bench_memory(batch, noise_samples, threads, sink):
     for v in ("baseline", "equiactor", "equivla"):
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--memory-child", v, "--batch", str(batch),
-                              "--noise-samples", str(noise_samples)], capture_output=True, text=True, env=env)
+        # a fresh interpreter running this module (``-m`` from the repository root, as the CLI is run)
+        out = subprocess.run([sys.executable, "-m", "bench.bench_e2e", "--memory-child", v, "--batch", str(batch),
+                              "--noise-samples", str(noise_samples)], capture_output=True, text=True, env=env,
+                             cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         if out.returncode:
             raise SystemExit(f"memory child for {v} failed:\n{out.stderr}")
         r = json.loads(out.stdout.strip().splitlines()[-1])
@@ -194,7 +194,8 @@ def bench_memory(batch, noise_samples, threads, sink):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python3 -m bench.bench_e2e",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--orders", type=int, nargs="+", default=[4, 8, 16])
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--batch", type=int, default=64)

@@ -1,9 +1,9 @@
 """Action-head cost: EquiActor vs the baseline DiT at EQUAL dense width and depth (issue 6, part 2).
 
-    python3 bench/bench_head.py                          # C_4, C_8, C_16; train B 64, 256; inference B 1, 8
-    python3 bench/bench_head.py --quick --threads 1      # tiny smoke run (seconds)
-    python3 bench/bench_head.py --compile                # also torch.compile'd heads (slow to compile)
-    python3 bench/bench_head.py --ref 35f2ee4            # + the heads of that revision, same weights, side by side
+    python3 -m bench.bench_head                          # C_4, C_8, C_16; train B 64, 256; inference B 1, 8
+    python3 -m bench.bench_head --quick --threads 1      # tiny smoke run (seconds)
+    python3 -m bench.bench_head --compile                # also torch.compile'd heads (slow to compile)
+    python3 -m bench.bench_head --ref 35f2ee4            # + the heads of that revision, same weights, side by side
 
 What is timed (one JSON line per case on stdout, then a summary line):
 
@@ -52,45 +52,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import sys
 import time
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch
 
+from bench.common import load_ref_modules
 from models.actor import ACTION_REPS, STATE_REP, EquiActor
 from models.backbone import Backbone
 from models.baseline import BaselineDiT
 
 VARIANTS = ("baseline", "equiactor", "equivla")
 TARGETS = {"train": 1.3, "infer": 1.2}
-
-
-def load_ref_modules(rev: str, names=("actor", "baseline")):
-    """``models/<name>.py`` as of git revision ``rev``, imported as the package ``models_ref``
-    (for before/after timings of the same heads in one process).  Returns ``{name: module}``."""
-    import atexit
-    import importlib
-    import shutil
-    import subprocess
-    import tempfile
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    tmp = tempfile.mkdtemp(prefix="bench_ref_")
-    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
-    pkg = os.path.join(tmp, "models_ref")
-    os.makedirs(pkg)
-    open(os.path.join(pkg, "__init__.py"), "w").close()
-    for n in names:
-        src = subprocess.run(["git", "-C", root, "show", f"{rev}:models/{n}.py"], capture_output=True, text=True)
-        if src.returncode:
-            raise SystemExit(f"--ref {rev}: cannot read models/{n}.py: {src.stderr.strip()}")
-        with open(os.path.join(pkg, f"{n}.py"), "w") as f:
-            f.write(src.stdout)
-    sys.path.insert(0, os.path.dirname(pkg))
-    return {n: importlib.import_module(f"models_ref.{n}") for n in names}
 
 
 def build_heads(u, width, depth, heads, horizon, cond_dim, ctx_dim, keypoints, actor_cls=EquiActor,
@@ -226,7 +199,7 @@ def run_case(mode, u, B, args, sizes, bf16, compiled, ref=None):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python3 -m bench.bench_head", description=__doc__.split("\n")[0])
     ap.add_argument("--orders", type=int, nargs="+", default=[4, 8, 16])
     ap.add_argument("--batches", type=int, nargs="+", default=[64, 256], help="training-step batches")
     ap.add_argument("--infer-batches", type=int, nargs="+", default=[1, 8], help="inference batches")

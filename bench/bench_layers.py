@@ -32,19 +32,16 @@ inference <= 1.05x dense (attention: against the faster of ``dense`` and
 Fourier path beats the dense-expanded one.  Timings on a machine busy with other work
 are not meaningful (small multi-threaded ops suffer most): run it on idle cores.
 
-    python3 bench/bench_layers.py                  # full grid, 2 threads (a few minutes)
-    python3 bench/bench_layers.py --quick          # tiny smoke run (well under a minute)
-    python3 bench/bench_layers.py --orders 8 --widths 1536 --batches 64,2048 --layers linear
-    python3 bench/bench_layers.py --quick --compile --json-out /tmp/layers.jsonl
+    python3 -m bench.bench_layers                  # full grid, 2 threads (a few minutes)
+    python3 -m bench.bench_layers --quick          # tiny smoke run (well under a minute)
+    python3 -m bench.bench_layers --orders 8 --widths 1536 --batches 64,2048 --layers linear
+    python3 -m bench.bench_layers --quick --compile --json-out /tmp/layers.jsonl
 """
 import argparse
 import json
-import os
 import statistics
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -328,7 +325,8 @@ def summarise(results, constructions, compile_failures, escnn_status):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python3 -m bench.bench_layers",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--orders", default="4,8,16")
     ap.add_argument("--widths", default=None, help="dense widths D (default 128,256,512,1536; --quick 128,512)")
     ap.add_argument("--batches", default=None,

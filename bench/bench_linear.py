@@ -5,16 +5,13 @@ interleaved round by round, in one process, and the medians compared.  Prints on
 object.  escnn's Linear is timed too when escnn imports (it needs gfortran and
 numpy < 2 to install); otherwise it is reported as skipped.
 
-    python bench/bench_linear.py            # C_8, 24 -> 48 fields, batch 2048, 2 threads
+    python3 -m bench.bench_linear            # C_8, 24 -> 48 fields, batch 2048, 2 threads
 """
 import argparse
 import json
-import os
 import statistics
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch
 from torch import nn
 
@@ -31,7 +28,7 @@ def timeit(fn, reps):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(prog="python3 -m bench.bench_linear", description=__doc__)
     ap.add_argument("--order", type=int, default=8)
     ap.add_argument("--in-fields", type=int, default=24)
     ap.add_argument("--out-fields", type=int, default=48)

@@ -1,6 +1,6 @@
 """Benchmark of the three policy variants (issue 4 closing note); prints one JSON object.
 
-``python bench/bench_models.py [--batch 32] [--rounds 5] [--backbone PATH] [--data DIR]``
+``python3 -m bench.bench_models [--batch 32] [--rounds 5] [--backbone PATH] [--data DIR]``
 
 * parameter counts per variant (trainable / frozen backbone);
 * forward+backward+AdamW train-step time per variant at the default sizes on cached features,
@@ -15,16 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import numpy as np
 import torch
 
+from bench.common import observations as _obs
 from cyclic import rotate_image
 from models.backbone import Backbone
 from models.equivariance import epsilon_eq
@@ -32,20 +28,8 @@ from models.perceptor import act_tokens, frame_average
 from models.policy import VARIANTS, build_policy
 
 
-def _obs(B, size, gen, data=None):
-    if data is not None:
-        idx = np.random.default_rng(0).choice(len(data), B, replace=False)
-        return dict(top=torch.from_numpy(data.top[idx]), wrist=torch.from_numpy(data.wrist[idx]),
-                    state=torch.from_numpy(data.state[idx]),
-                    instruction=[data.instructions[data.frame_episode[i]] for i in idx])
-    return dict(top=torch.randint(0, 256, (B, size, size, 3), dtype=torch.uint8, generator=gen),
-                wrist=torch.randint(0, 256, (B, size, size, 3), dtype=torch.uint8, generator=gen),
-                state=torch.randn(B, 6, generator=gen) * 0.2,
-                instruction=["put the red block on the blue pad"] * B)
-
-
 def main(argv=None):
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python3 -m bench.bench_models")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--backbone", default=None, help="pretrained backbone .safetensors (default: random init)")

@@ -1,10 +1,10 @@
 """Perception cost: token-level frame averaging, the training-time feature cache, stochastic FA
 (issue 6, part 3).
 
-    python3 bench/bench_perception.py                         # C_4, C_8, C_16; batches 1, 32
-    python3 bench/bench_perception.py --quick --threads 1     # tiny smoke run (seconds)
-    python3 bench/bench_perception.py --backbone checkpoints/backbone.safetensors --data data/place-relative
-    python3 bench/bench_perception.py --parts sfa --ref 35f2ee4   # (c) + frame_average of that revision
+    python3 -m bench.bench_perception                         # C_4, C_8, C_16; batches 1, 32
+    python3 -m bench.bench_perception --quick --threads 1     # tiny smoke run (seconds)
+    python3 -m bench.bench_perception --backbone checkpoints/backbone.safetensors --data data/place-relative
+    python3 -m bench.bench_perception --parts sfa --ref 35f2ee4   # (c) + frame_average of that revision
 
 One JSON line per case on stdout (medians over ``--rounds`` timed rounds after one warm-up
 round; the timed variants of a case are interleaved round by round in this one process):
@@ -45,12 +45,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import sys
 import time
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np
 import torch
@@ -229,7 +225,7 @@ def bench_sfa(bb, args, ref=None):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python3 -m bench.bench_perception", description=__doc__.split("\n")[0])
     ap.add_argument("--orders", type=int, nargs="+", default=[4, 8, 16])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 32], help="image batches of (a) and (c)")
     ap.add_argument("--rounds", type=int, default=5, help="timed rounds of (a) and (c), plus one warm-up")
@@ -280,7 +276,7 @@ def main(argv=None):
     if "sfa" in parts:
         ref = None
         if args.ref:
-            from bench.bench_head import load_ref_modules
+            from bench.common import load_ref_modules
             ref = load_ref_modules(args.ref, ("perceptor",))["perceptor"]
         res["sfa"] = bench_sfa(bb, args, ref)
     summ = {"bench": "perception", "summary": True, "wall_s": round(time.perf_counter() - t0, 1)}

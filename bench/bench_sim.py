@@ -1,6 +1,6 @@
 """Benchmark the tabletop simulator; prints one JSON object.
 
-    python bench/bench_sim.py --seeds 100 [--steps 300] [--num-envs 2] [--skip-experts]
+    python3 -m bench.bench_sim --seeds 100 [--steps 300] [--num-envs 2] [--skip-experts]
 
 Reports: single-process env steps/s (random actions, two 64 px renders per step),
 AsyncVectorEnv steps/s (total env steps over all workers), expert success rate per task over
@@ -16,14 +16,11 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import sim  # noqa: E402
+import sim
 
 
 def bilinear_rotate(img: np.ndarray, theta: float) -> np.ndarray:
@@ -120,7 +117,7 @@ def experts(n_seeds: int) -> dict:
 
 
 def main():
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(prog="python3 -m bench.bench_sim")
     p.add_argument("--seeds", type=int, default=100, help="expert seeds per task")
     p.add_argument("--steps", type=int, default=300, help="steps for the speed measurements")
     p.add_argument("--num-envs", type=int, default=2)

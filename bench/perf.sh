@@ -11,14 +11,14 @@ Q=${QUICK:+--quick}
 OUT=${QUICK:+/tmp/perf-quick}
 OUT=${OUT:-docs/perf}
 mkdir -p "$OUT"
-run() {  # run NAME script args...
+run() {  # run NAME module args...
   local name=$1; shift
-  echo "== $name: python3 $* $Q" >&2
-  python3 "$@" $Q > "$OUT/$name.jsonl.tmp" && mv "$OUT/$name.jsonl.tmp" "$OUT/$name.jsonl"
+  echo "== $name: python3 -m $* $Q" >&2
+  python3 -m "$@" $Q > "$OUT/$name.jsonl.tmp" && mv "$OUT/$name.jsonl.tmp" "$OUT/$name.jsonl"
 }
 T=${THREADS:-2}
-run layers bench/bench_layers.py --threads $T
-run head bench/bench_head.py --threads $T
-run perception bench/bench_perception.py --threads $T
-run e2e bench/bench_e2e.py --threads $T --bf16
+run layers bench.bench_layers --threads $T
+run head bench.bench_head --threads $T
+run perception bench.bench_perception --threads $T
+run e2e bench.bench_e2e --threads $T --bf16
 echo "done: $OUT/{layers,head,perception,e2e}.jsonl" >&2

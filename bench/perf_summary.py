@@ -1,6 +1,6 @@
 """Print the README's performance tables from the JSON lines that ``bench/perf.sh`` wrote.
 
-    python3 bench/perf_summary.py [--dir docs/perf]
+    python3 -m bench.perf_summary [--dir docs/perf]
 
 Every figure is read from ``layers.jsonl``, ``head.jsonl``, ``perception.jsonl`` and
 ``e2e.jsonl``; the tables aggregate cases with medians and name the spread (min-max).
@@ -126,7 +126,8 @@ def e2e(d):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python3 -m bench.perf_summary",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dir", default="docs/perf")
     d = Path(ap.parse_args().dir)
     for f in (layers, head, perception, e2e):

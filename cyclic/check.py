@@ -18,6 +18,7 @@ from typing import Callable, Union
 
 import torch
 
+from .group import check_element, check_int, check_order
 from .reps import Rep
 
 __all__ = ["EquivarianceResult", "check_equivariance"]
@@ -75,7 +76,8 @@ def check_equivariance(
             (``.train()`` / ``.eval()``); stochastic modules must be seeded by the caller.
         in_rep, out_rep: each a :class:`Rep` (acting on the last axis) or a callable
             ``(g, x) -> x'`` for custom actions (token permutations, images, ...).
-        x: test input; default ``in_rep.randn(batch)``.
+        x: test input, non-empty; default ``in_rep.randn(batch)`` (features last,
+            regular fields laid out ``(..., channels, u)``).
         u: group order (default: taken from ``in_rep``/``out_rep`` if one is a Rep).
         elements: which g to test (default all of C_u).
     Returns:
@@ -86,15 +88,21 @@ def check_equivariance(
         if not reps:
             raise ValueError("pass u= when neither in_rep nor out_rep is a cyclic.Rep")
         u = reps[0].u
+    u = check_order(u)
     act_in, act_out = _as_action(in_rep, u, "in_rep"), _as_action(out_rep, u, "out_rep")
     if x is None:
         if not isinstance(in_rep, Rep):
             raise ValueError("pass x= when in_rep is a callable")
-        x = in_rep.randn(batch, generator=generator, dtype=dtype)
+        x = in_rep.randn(check_int(batch, "batch"), generator=generator, dtype=dtype)
+    if isinstance(x, torch.Tensor) and x.numel() == 0:
+        raise ValueError(f"the test input x is empty (shape {tuple(x.shape)}): the check would pass vacuously")
+    gs = list(range(u)) if elements is None else [check_element(g, u) for g in elements]
+    if not gs:
+        raise ValueError("elements is empty: the check would pass vacuously")
     y = fn(x)
     scale = float(y.abs().max()) if y.numel() else 0.0
     per, norms = [], []
-    for g in (range(u) if elements is None else elements):
+    for g in gs:
         r = fn(act_in(g, x)) - act_out(g, y)
         per.append(float(r.abs().max()) if r.numel() else 0.0)
         norms.append(float(r.reshape(r.shape[0], -1).norm(dim=1).mean()) if r.ndim and r.numel() else 0.0)

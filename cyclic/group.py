@@ -19,6 +19,29 @@ from dataclasses import dataclass
 __all__ = ["CyclicGroup", "check_order", "check_element"]
 
 
+def check_int(value, name: str, minimum: int = 1) -> int:
+    """Validate an integer argument (a number of fields, heads, a width): an integer
+    ``>= minimum`` (integral floats such as ``4.0`` are accepted, ``bool`` is not).
+    Returns it as ``int``; raises ``ValueError`` naming the argument otherwise.
+
+    >>> check_int(3, "fields")
+    3
+    >>> check_int(0, "heads")
+    Traceback (most recent call last):
+    ...
+    ValueError: heads must be an integer >= 1, got 0
+    """
+    ok = not isinstance(value, bool)
+    if ok:
+        try:
+            ok = int(value) == value and int(value) >= minimum
+        except (TypeError, ValueError, OverflowError):
+            ok = False
+    if not ok:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def check_order(u) -> int:
     """Validate a group order: an integer u >= 1.  Returns it as ``int``.
 

@@ -9,7 +9,13 @@ Conventions (shared with :mod:`cyclic.grid`):
   ``torch.rot90(x, 1, dims=(-2, -1))`` for a quarter turn.  When 4*g/u is an integer the
   rotation is the exact pixel permutation ``torch.rot90(x, 4*g//u, dims=(-2, -1))``
   (any dtype, bit exact, a homomorphism); otherwise it is resampled with
-  ``affine_grid`` + ``grid_sample`` (``align_corners=False``, zero padding).
+  ``affine_grid`` + ``grid_sample`` (``align_corners=False``, zero padding) -- once per
+  coset of the quarter-turn subgroup: g = g0 + j*s (``c, s = cyclic.grid.exact_subgroup(u)``,
+  0 < g0 < s) is ``rot90^(j*4/c)`` of the resampled rotation by g0, so
+  ``rotate_image(x, g + s, u) == rot90(rotate_image(x, g, u), 4/c)`` bit exactly for every g
+  (for u divisible by 4: rotation by g + u/4 is rot90 of rotation by g).  Resampling the
+  rotated input, ``rotate_image(rot90(x), g)`` vs ``rot90(rotate_image(x, g))``, agrees to
+  float round-off only (``grid_sample`` visits the four bilinear corners in a fixed order).
 * dtypes: floating tensors are resampled in their own dtype.  Integer tensors (e.g.
   uint8 images) are resampled in float32 (float64 for 32/64-bit integers), then rounded
   to nearest, clamped to the dtype's range and cast back.  bool/complex are rejected on
@@ -107,13 +113,22 @@ def _cast_back(y: torch.Tensor, dtype) -> torch.Tensor:
     return y.round().clamp_(info.min, info.max).to(dtype)
 
 
+def _coset(g: int, u: int) -> tuple[int, int]:
+    """``(g0, k)`` with rotation by g = quarter turns ``k`` after rotation by g0 in [0, s)."""
+    c = math.gcd(u, 4)
+    s = u // c
+    return g % s, (g // s) * (4 // c)
+
+
 def _resample(x: torch.Tensor, gs, u: int, mode: str) -> torch.Tensor:
     """Resample x ``(..., H, W)`` by each g in gs; returns ``(len(gs), ..., H, W)``."""
     H, W = x.shape[-2:]
     lead = x.shape[:-2]
     wd = _work_dtype(x.dtype)
-    xf = x.reshape(1, -1, H, W).to(wd)                     # (1, M, H, W): one grid per rotation
     k = len(gs)
+    if x.numel() == 0:  # grid_sample rejects empty batches; nothing to resample
+        return x.new_zeros((k, *lead, H, W))
+    xf = x.reshape(1, -1, H, W).to(wd)                     # (1, M, H, W): one grid per rotation
     theta = _theta(gs, u, wd, x.device)
     grid = F.affine_grid(theta, [k, xf.shape[1], H, W], align_corners=False)
     y = F.grid_sample(xf.expand(k, -1, -1, -1), grid, mode=mode, padding_mode="zeros",
@@ -151,18 +166,21 @@ def rotate_image(x: torch.Tensor, g, u, mode: str = "bilinear", mask: bool = Fal
     m = circular_mask(H, device=x.device, dtype=x.dtype) if mask else None
     if m is not None:
         x = x * m
-    if (4 * g) % u == 0 and not force_resample:
-        y = torch.rot90(x, (4 * g) // u, dims=(-2, -1))
-        return y if m is None else y * m     # mask is rot90-invariant; keeps the contract
-    y = _resample(x, [g], u, mode)[0]
-    return y if m is None else y * m
+    if force_resample:
+        y = _resample(x, [g], u, mode)[0]
+        return y if m is None else y * m
+    g0, k = _coset(g, u)                      # g0 == 0 exactly when 4*g/u is an integer
+    y = x if g0 == 0 else _resample(x, [g0], u, mode)[0]
+    y = torch.rot90(y, k, dims=(-2, -1)) if k % 4 else y
+    return y if m is None else y * m          # mask is rot90-invariant; keeps the contract
 
 
 def rotate_all(x: torch.Tensor, u, mask: bool = False, mode: str = "bilinear") -> torch.Tensor:
     """All |G| rotations of a batch: ``(..., C, H, W)`` -> ``(..., u, C, H, W)``.
 
     ``out[..., h, :, :, :] == rotate_image(x, h, u, mode, mask)`` (bit exact): rot90 for the
-    quarter turns, one batched ``grid_sample`` call for all other elements.  This is the
+    quarter turns, one batched ``grid_sample`` call for the coset representatives
+    0 < g0 < s (u/4 - 1 of them for u divisible by 4) and rot90 of those for the rest.  This is the
     stack ``{h . x}_{h in G}`` that Eq. fa_equi / fa_inv feed to the frozen ViT.
 
     >>> x = torch.rand(2, 3, 8, 8)
@@ -179,12 +197,12 @@ def rotate_all(x: torch.Tensor, u, mask: bool = False, mode: str = "bilinear") -
         x = x * m
     lead = x.shape[:-3]
     out = torch.empty((u,) + tuple(x.shape), dtype=x.dtype, device=x.device)
-    exact = [h for h in range(u) if (4 * h) % u == 0]
-    rest = [h for h in range(u) if (4 * h) % u != 0]
-    for h in exact:
-        out[h] = torch.rot90(x, (4 * h) // u, dims=(-2, -1))
-    if rest:
-        out[rest] = _resample(x, rest, u, mode)
+    s = u // math.gcd(u, 4)
+    res = _resample(x, list(range(1, s)), u, mode) if s > 1 else None   # (s-1, ..., C, H, W)
+    for h in range(u):
+        g0, k = _coset(h, u)
+        y = x if g0 == 0 else res[g0 - 1]
+        out[h] = torch.rot90(y, k, dims=(-2, -1)) if k % 4 else y
     if m is not None:
         out = out * m
     return out.movedim(0, len(lead)).contiguous()

@@ -24,8 +24,9 @@ Two execution paths for regular -> regular (``path=`` of :class:`EquivariantLine
 
 * ``"dense"``: expand ``w`` to the block-circulant ``(C_out*u, C_in*u)`` matrix W with
   one ``index_select`` (the gradient is summed back along the circulant diagonals by a
-  gather + sum, see :func:`circulant_expand`) and call ``F.linear``; in inference
-  (no grad) W is memoised, so it costs exactly one ``nn.Linear`` call.
+  gather + sum, see :func:`circulant_expand`) and call ``F.linear``; in CPU inference
+  (no grad) W is memoised (checked against a snapshot of the parameters, see
+  :func:`_memoised`), so it costs one ``nn.Linear`` call plus a parameter comparison.
 * ``"fourier"``: the real DFT along the group axis diagonalises every circulant block
   (``y[o] = sum_i w[o, i] (*) x[i]`` is a circular convolution, so
   ``DFT(y)[o, f] = sum_i DFT(w)[o, i, f] DFT(x)[i, f]``): frequencies 0 and u/2 mix the
@@ -37,6 +38,13 @@ Two execution paths for regular -> regular (``path=`` of :class:`EquivariantLine
   ``"dense"``.  Both paths compute the same function to float round-off, with the same
   parameters and ``state_dict``.
 
+Layout and contract: input ``(..., in_rep.dim)`` with any number of leading dims (none
+included), regular blocks laid out ``(..., channels, u)`` flattened (group index
+fastest); every layer satisfies ``f(rho_in(g) x) = rho_out(g) f(x)`` for all g in C_u,
+to float round-off in the layer's dtype (float64 layers to ~1e-15 relative: the Hom
+bases are computed in float64 and every constant buffer is re-derived from that float64
+original whenever the module changes dtype or device, see ``EquivariantLinear._apply``).
+
 >>> import torch
 >>> from cyclic import Rep
 >>> lin = EquivariantLinear(Rep("2xreg", 8), Rep("3xreg", 8))
@@ -46,9 +54,14 @@ Two execution paths for regular -> regular (``path=`` of :class:`EquivariantLine
 >>> y1 = lin(Rep("2xreg", 8).act(3, x)); y2 = Rep("3xreg", 8).act(3, lin(x))
 >>> bool(torch.allclose(y1, y2, atol=1e-6))
 True
+
+Why one file of over 500 lines: the Hom-space bases, the two execution paths (dense
+block-circulant and Fourier) and the layer that picks between them share private helpers and
+one memo; split apart, each part would import the others' internals.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from functools import lru_cache
 
@@ -57,6 +70,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .group import check_int
 from .reps import Irrep, Rep, _canonical_rows
 
 __all__ = ["EquivariantLinear", "RegularLinear", "hom_basis", "circulant_expand", "fourier_regular_linear",
@@ -85,17 +99,23 @@ def _hom_basis_np(kin: Irrep, kout: Irrep, u: int) -> np.ndarray:
         return np.zeros((0, do, di))
     B = _canonical_rows(U[:, :k].T)
     B = B / np.abs(B).max(axis=1, keepdims=True)  # readable: largest entry is +-1
-    B = np.round(B, 12) + 0.0  # drop SVD round-off (keeps e.g. cos 45 deg to 1e-12)
+    # Drop SVD round-off where the exact entry is 0 or +-1, keep every other entry at full
+    # float64 precision (rounding to a fixed number of decimals would cost equivariance:
+    # cos(2 pi / 5) rounded to 12 decimals is off by 4e-13).
+    B = np.where(np.abs(B) < 1e-12, 0.0, B)
+    B = np.where(np.abs(np.abs(B) - 1.0) < 1e-12, np.sign(B), B) + 0.0
     out = B.reshape(k, do, di)
     out.setflags(write=False)
     return out
 
 
 def hom_basis(in_block: Irrep, out_block: Irrep, u: int, dtype=torch.float64) -> torch.Tensor:
-    """Basis of Hom_G(block_in, block_out), shape ``(n_basis, d_out, d_in)``.
+    """Basis of Hom_G(block_in, block_out), shape ``(n_basis, d_out, d_in)``: every
+    ``B = basis[k]`` satisfies ``B rho_in(g) = rho_out(g) B`` for all g.
 
     For regular -> regular it is the u cyclic shift matrices (circulants); otherwise
-    the range of the Reynolds projector (see the module docstring).
+    the range of the Reynolds projector (see the module docstring), computed in float64
+    (exact to float64 round-off, ~1e-16) and then cast once to ``dtype``.
 
     >>> from cyclic.reps import Irrep
     >>> hom_basis(Irrep("irrep", 0), Irrep("reg"), 4)[0, :, 0]   # broadcast
@@ -129,7 +149,12 @@ def _circulant_tables_impl(ci: int, u: int, device) -> tuple[torch.Tensor, torch
     return fwd, bwd
 
 
-_circulant_tables_cached = lru_cache(maxsize=128)(_circulant_tables_impl)
+@lru_cache(maxsize=128)
+def _circulant_tables_cached(ci: int, u: int, device):
+    # built outside inference mode: an inference tensor in a cache would make every later
+    # autograd use fail ("Inference tensors cannot be saved for backward")
+    with torch.inference_mode(False):
+        return _circulant_tables_impl(ci, u, device)
 
 
 def _circulant_tables(ci: int, u: int, device):
@@ -168,6 +193,8 @@ def circulant_expand(w: torch.Tensor) -> torch.Tensor:
             [2., 1., 3.],
             [3., 2., 1.]])
     """
+    if not isinstance(w, torch.Tensor) or w.ndim != 3:
+        raise ValueError(f"circulant_expand expects w of shape (C_out, C_in, u), got {tuple(getattr(w, 'shape', ()))}")
     co, ci, u = w.shape
     if (w.numel() * u < _CUSTOM_BACKWARD_MIN or torch.compiler.is_compiling()
             or not (w.requires_grad and torch.is_grad_enabled())):
@@ -222,7 +249,10 @@ def _fourier_mats_impl(u: int, dtype, device):
     return (*(m.to(dtype) for m in mats), len(real), h)
 
 
-_fourier_mats_cached = lru_cache(maxsize=64)(_fourier_mats_impl)
+@lru_cache(maxsize=64)
+def _fourier_mats_cached(u: int, dtype, device):
+    with torch.inference_mode(False):  # see _circulant_tables_cached
+        return _fourier_mats_impl(u, dtype, device)
 
 
 def _fourier_mats(u: int, dtype, device):
@@ -283,10 +313,14 @@ def fourier_regular_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | N
     >>> bool(torch.allclose(y, x @ circulant_expand(w).T, atol=1e-5))
     True
     """
+    if not isinstance(w, torch.Tensor) or w.ndim != 3:
+        raise ValueError(f"fourier_regular_linear expects w of shape (C_out, C_in, u), got {tuple(getattr(w, 'shape', ()))}")
     co, ci, u = w.shape
-    if x.shape[-1] != ci * u:
+    if not isinstance(x, torch.Tensor) or x.ndim == 0 or x.shape[-1] != ci * u:
         raise ValueError(f"fourier_regular_linear expected input with last axis {ci * u} ({ci} fields x u={u}), "
-                         f"got {tuple(x.shape)}")
+                         f"got {tuple(getattr(x, 'shape', ()))}")
+    if b is not None and (not isinstance(b, torch.Tensor) or b.shape != (co,)):
+        raise ValueError(f"fourier_regular_linear expects a bias of shape ({co},), got {tuple(getattr(b, 'shape', ()))}")
     return _fourier_apply(x, *_fourier_weights(w, b), u)
 
 
@@ -313,7 +347,11 @@ def fixed_subspace_basis(rep: Rep) -> torch.Tensor:
     tensor([[1., 0., 0., 0., 0., 0., 0.],
             [0., 0., 0., 1., 1., 1., 1.]], dtype=torch.float64)
     """
-    out = torch.zeros(_num_fixed(rep), rep.dim, dtype=torch.float64)
+    return torch.tensor(_fixed_subspace_np(rep))
+
+
+def _fixed_subspace_np(rep: Rep) -> np.ndarray:
+    out = np.zeros((_num_fixed(rep), rep.dim))
     r = 0
     for (m, b), sl in zip(rep.terms, rep.slices()):
         d = b.dim(rep.u)
@@ -350,8 +388,9 @@ def auto_path(in_fields: int, out_fields: int, u: int) -> str:
 class EquivariantLinear(nn.Module):
     """Equivariant linear layer ``y = W x + b`` from ``in_rep`` to ``out_rep``.
 
-    Input ``(..., in_rep.dim)``, output ``(..., out_rep.dim)``; regular fields are
-    laid out ``(..., channels, u)`` flattened (group index fastest).
+    Input ``(..., in_rep.dim)`` with any number of leading dims (none included), output
+    ``(..., out_rep.dim)``; regular fields are laid out ``(..., channels, u)`` flattened
+    (group index fastest).  Contract: ``f(rho_in(g) x) = rho_out(g) f(x)`` for every g.
 
     Parameters (one ``state_dict`` in train and eval mode; the bases are
     non-persistent buffers recomputed from the reps):
@@ -362,10 +401,17 @@ class EquivariantLinear(nn.Module):
       pair (output term j, input term i) with a non-zero Hom space, and ``bias`` of
       shape ``(k,)`` with k the dimension of rho_out's fixed subspace.
 
+    dtype and device: the constant buffers (Hom bases, bias basis) follow the module
+    through ``.to()`` / ``.double()`` / ``.half()`` / ``.to_empty()`` and are re-derived
+    from their float64 originals on every such conversion (never upcast from float32), so
+    a float64 layer is equivariant to float64 round-off.  A layer without parameters (a
+    zero map: Hom_G(in, out) = 0 and no bias) keeps a 0-element buffer ``_dtype_ref`` so
+    its output still follows the module's dtype and device.
+
     Under autograd the weights are assembled from the parameters on every call (one
     ``index_select`` for the circulant case, or the frequency-domain weights on the
     Fourier path), so they always reflect the parameters; in inference (no grad) they
-    are memoised, see :meth:`_weights`.  :meth:`to_linear` exports a plain
+    are memoised, see :func:`_memoised`.  :meth:`to_linear` exports a plain
     ``nn.Linear`` computing exactly the same function.
 
     Args:
@@ -374,8 +420,8 @@ class EquivariantLinear(nn.Module):
         path: how a pure regular -> regular layer is executed (same function, same
             parameters): ``"dense"`` (block-circulant matrix + ``F.linear``),
             ``"fourier"`` (irrep basis, :func:`fourier_regular_linear`) or ``"auto"``
-            (:func:`auto_path`; ``"dense"`` under autocast and ``torch.compile``).  A
-            plain attribute, may be changed later; other layers accept only ``"auto"``
+            (:func:`auto_path`; ``"dense"`` under autocast and ``torch.compile``).  May be
+            changed later (validated on assignment); other layers accept only ``"auto"``
             and ``"dense"``.
     """
 
@@ -387,14 +433,14 @@ class EquivariantLinear(nn.Module):
             raise ValueError(
                 f"mismatched group orders: in_rep is a representation of C_{in_rep.u}, out_rep of C_{out_rep.u}"
             )
+        if not isinstance(bias, (bool, np.bool_)):
+            raise ValueError(f"bias must be True or False, got {bias!r}")
         self.in_rep, self.out_rep, self.u = in_rep, out_rep, in_rep.u
         self.in_features, self.out_features = in_rep.dim, out_rep.dim
         fan_in = max(in_rep.dim, 1)
         self.circulant = in_rep.is_regular and out_rep.is_regular
-        if path not in PATHS or (path == "fourier" and not self.circulant):
-            allowed = PATHS if self.circulant else ("auto", "dense")
-            raise ValueError(f"path must be one of {allowed} for {in_rep} -> {out_rep}, got {path!r}")
-        self.path = path
+        self.path = path  # validated by the property setter
+        dtype = torch.get_default_dtype()  # parameters and buffers alike
         if self.circulant:
             ci, co, u = in_rep.num_regular_fields, out_rep.num_regular_fields, self.u
             bound = 1.0 / math.sqrt(fan_in)
@@ -405,17 +451,17 @@ class EquivariantLinear(nn.Module):
             self._pairs = {}  # "j_i" -> (d_out, d_in) of the block pair with a non-zero Hom space
             for jj, ((mo, bo), so) in enumerate(zip(out_rep.terms, out_rep.slices())):
                 for ii, ((mi, bi), si) in enumerate(zip(in_rep.terms, in_rep.slices())):
-                    basis = hom_basis(bi, bo, self.u, torch.float32)
-                    nb = basis.shape[0]
+                    exact = _hom_basis_np(bi, bo, self.u)  # float64 original, cached per block pair
+                    nb = exact.shape[0]
                     if nb == 0:
                         continue
-                    do, di = basis.shape[1], basis.shape[2]
+                    do, di = exact.shape[1], exact.shape[2]
                     # Variance so that E||block||_F^2 matches a dense Kaiming-uniform init.
-                    norm2 = float((basis.double() ** 2).sum())
+                    norm2 = float((exact ** 2).sum())
                     bound = math.sqrt(3.0 * do * di / (fan_in * norm2))
                     name = f"weight_{jj}_{ii}"
                     self.register_parameter(name, nn.Parameter(torch.empty(mo, mi, nb).uniform_(-bound, bound)))
-                    self.register_buffer(f"_basis_{jj}_{ii}", basis, persistent=False)
+                    self.register_buffer(f"_basis_{jj}_{ii}", torch.tensor(exact, dtype=dtype), persistent=False)
                     self._pairs[f"{jj}_{ii}"] = (do, di)
         # The fixed subspace of rho_out, one row per bias parameter (max entry 1, so each
         # parameter is the value it adds) -- built block by block, see fixed_subspace_basis.
@@ -428,15 +474,73 @@ class EquivariantLinear(nn.Module):
         # order: a repeat instead of a matmul (same function), and no basis buffer.
         self._bias_repeat = self.circulant and self.bias is not None
         if self.bias is not None and not self._bias_repeat:
-            self.register_buffer("_bias_basis", fixed_subspace_basis(out_rep).float(), persistent=False)
+            self.register_buffer("_bias_basis", torch.tensor(_fixed_subspace_np(out_rep), dtype=dtype), persistent=False)
         else:
             self._bias_basis = None
+        # every tensor the weights are built from, by attribute name (read through getattr
+        # when a parametrization or a pruning hook has replaced the plain parameter)
+        self._param_names = tuple(self._parameters)
+        if next(self.parameters(), None) is None:
+            # a zero map without parameters: this empty buffer carries the module's dtype and
+            # device through .to() / .double() so the (zero) output follows them
+            self.register_buffer("_dtype_ref", torch.zeros(0, dtype=dtype), persistent=False)
         # path="auto" decision for this layer's shape (see auto_path)
         self._auto_fourier = self.circulant and auto_path(
             in_rep.num_regular_fields, out_rep.num_regular_fields, self.u) == "fourier"
 
+    # -- execution path (a validated plain attribute) -------------------------------------
+    @property
+    def path(self) -> str:
+        """``"auto"``, ``"dense"`` or (pure regular layers only) ``"fourier"``."""
+        d = self.__dict__
+        return d["_path"] if "_path" in d else d.get("path", "auto")
+
+    @path.setter
+    def path(self, value: str) -> None:
+        if value not in PATHS or (value == "fourier" and not self.circulant):
+            allowed = PATHS if self.circulant else ("auto", "dense")
+            raise ValueError(f"path must be one of {allowed} for {self.in_rep} -> {self.out_rep}, got {value!r}")
+        self.__dict__["_path"] = value
+
+    # -- dtype / device of the constant buffers -------------------------------------------
+    def _exact_buffer(self, name: str) -> np.ndarray:
+        """The float64 original of the constant buffer ``name``."""
+        if name == "_bias_basis":
+            return _fixed_subspace_np(self.out_rep)
+        jj, ii = map(int, name[len("_basis_"):].split("_"))
+        return _hom_basis_np(self.in_rep.terms[ii][1], self.out_rep.terms[jj][1], self.u)
+
+    def _apply(self, fn, recurse=True):
+        # nn.Module converts buffers with fn: float32 -> float64 by upcasting (keeping the
+        # float32 rounding of cos(2 pi k / u)), and to_empty() leaves them uninitialised.
+        # Afterwards every constant buffer is made equal to its float64 original rounded
+        # once to the buffer's (new) dtype -- in place, so share_memory() etc. keep their
+        # storage, and only where it differs.
+        out = super()._apply(fn, recurse)
+        for name, buf in self._buffers.items():
+            if (buf is None or not buf.is_floating_point() or not buf.numel() or buf.device.type == "meta"
+                    or not (name == "_bias_basis" or name.startswith("_basis_"))):
+                continue
+            with torch.no_grad():
+                exact = torch.tensor(self._exact_buffer(name), dtype=buf.dtype, device=buf.device)
+                if not torch.equal(buf, exact):
+                    try:
+                        buf.copy_(exact)
+                    except RuntimeError:  # e.g. an inference tensor outside inference mode
+                        self._buffers[name] = exact
+        return out
+
+    def _basis(self, key: str, like: torch.Tensor) -> torch.Tensor:
+        B = self._buffers[f"_basis_{key}"]
+        if B.dtype == like.dtype and B.device == like.device:
+            return B
+        # parameters and buffers in different dtypes (a parameter cast on its own): round
+        # from the float64 original rather than from the buffer
+        return torch.tensor(self._exact_buffer(f"_basis_{key}"), dtype=like.dtype, device=like.device)
+
     def dense_weight(self) -> torch.Tensor:
-        """The full ``(out_dim, in_dim)`` matrix W (differentiable in the parameters)."""
+        """The full ``(out_dim, in_dim)`` matrix W (differentiable in the parameters);
+        ``W rho_in(g) = rho_out(g) W`` for every g."""
         if self.circulant:
             return circulant_expand(self.weight)
         rows = []
@@ -450,8 +554,7 @@ class EquivariantLinear(nn.Module):
                     if bo.kind == "reg" and bi.kind == "reg":  # the circulant basis: one gather
                         row.append(circulant_expand(p))
                         continue
-                    B = getattr(self, f"_basis_{key}").to(p.dtype)
-                    row.append(torch.einsum("oib,bxy->oxiy", p, B).reshape(mo * do, mi * di))
+                    row.append(torch.einsum("oib,bxy->oxiy", p, self._basis(key, p)).reshape(mo * do, mi * di))
                 else:
                     row.append(self._new_zeros(so.stop - so.start, si.stop - si.start))
             rows.append(torch.cat(row, dim=1) if row else self._new_zeros(so.stop - so.start, 0))
@@ -461,7 +564,9 @@ class EquivariantLinear(nn.Module):
 
     def _new_zeros(self, rows: int, cols: int) -> torch.Tensor:
         ref = next(self.parameters(), None)
-        dtype = ref.dtype if ref is not None else torch.float32
+        if ref is None:
+            ref = self._buffers.get("_dtype_ref")
+        dtype = ref.dtype if ref is not None else torch.get_default_dtype()
         device = ref.device if ref is not None else None
         return torch.zeros(rows, cols, dtype=dtype, device=device)
 
@@ -471,14 +576,15 @@ class EquivariantLinear(nn.Module):
             return None
         if self._bias_repeat:
             return self.bias.repeat_interleave(self.u)
-        return self.bias @ self._bias_basis.to(self.bias.dtype)
+        return self.bias @ self._bias_basis.to(self.bias.dtype)  # 0/1 entries: exact in any dtype
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``x``: ``(..., in_rep.dim)`` -> ``(..., out_rep.dim)``."""
-        if x.shape[-1] != self.in_features:
+        """``x``: ``(..., in_rep.dim)`` -> ``(..., out_rep.dim)``, any leading dims."""
+        if not isinstance(x, torch.Tensor) or x.ndim == 0 or x.shape[-1] != self.in_features:
             raise ValueError(
                 f"EquivariantLinear expected input with last axis {self.in_features} ({self.in_rep} of C_{self.u}), "
-                f"got shape {tuple(x.shape)}"
+                f"i.e. (..., {self.in_features}), got "
+                f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}"
             )
         if self.path != "dense" and self._use_fourier(x):
             return _fourier_apply(x, *self._weights("fourier"), self.u)
@@ -497,12 +603,21 @@ class EquivariantLinear(nn.Module):
     def _weights(self, path: str = "dense"):
         """The weights for the forward pass: ``(W, b)`` (dense) or the frequency-domain
         ``(WR, WA, WB, bias offset)`` (fourier, see :func:`_fourier_weights`).  Under
-        autograd they are rebuilt every call; in inference (no grad) they are memoised
-        in a plain attribute -- not a buffer, so the state_dict is unchanged -- keyed on
-        the parameters' storage, dtype, device and in-place version counters, so an
-        optimizer step, ``load_state_dict`` or ``.to()`` invalidates it."""
-        return _memoised(self, path, self._parameters.values(),
+        autograd they are rebuilt every call; in CPU inference they are memoised in a
+        plain attribute -- not a buffer, so the state_dict is unchanged -- and reused
+        only while every parameter and buffer still equals the snapshot the memo was
+        built from (see :func:`_memoised`), however it was mutated."""
+        return _memoised(self, path, self._memo_tensors(),
                          self._dense_weights if path == "dense" else self._fourier_weights)
+
+    def _memo_tensors(self) -> list:
+        """The tensors the weights are a deterministic function of: the effective parameters
+        (``self.weight`` etc. as the forward pass reads them -- through a parametrization
+        (``torch.nn.utils.parametrize``) or a pruning hook if there is one) and the buffers."""
+        params = self._parameters
+        out = [params[n] if n in params else getattr(self, n) for n in self._param_names]
+        out += self._buffers.values()
+        return out
 
     def _dense_weights(self):
         return self.dense_weight(), self.dense_bias()
@@ -520,7 +635,8 @@ class EquivariantLinear(nn.Module):
 
     @torch.no_grad()
     def to_linear(self) -> nn.Linear:
-        """Export to a plain ``nn.Linear`` with the same dense weight and bias."""
+        """Export to a plain ``nn.Linear`` with the same dense weight and bias (same dtype
+        and device as the module); it computes exactly the same function."""
         W = self.dense_weight()
         lin = nn.Linear(self.in_features, self.out_features, bias=self.bias is not None,
                         device=W.device, dtype=W.dtype)
@@ -533,29 +649,59 @@ class EquivariantLinear(nn.Module):
         return f"{self.in_rep} -> {self.out_rep} (C_{self.u}), free parameters={self.num_free_parameters()}"
 
 
-def _memoised(owner: nn.Module, tag, params, build):
-    """``build()``, memoised on ``owner`` while no parameter needs a gradient (see
-    :meth:`EquivariantLinear._weights`).  One slot per ``tag`` (e.g. the dense and the
-    Fourier weights, so alternating paths -- autocast on and off -- do not rebuild),
-    keyed on each parameter's (version counter, storage pointer, dtype, device);
-    ``params`` may contain None (skipped).  Under autograd the memo is dropped.  Kept to
-    a few attribute reads: it runs on every inference call."""
-    if torch.is_grad_enabled() and any(p is not None and p.requires_grad for p in params) \
-            or torch.compiler.is_compiling():
-        owner.__dict__["_cache"] = None
-        return build()
-    key = []
-    for p in params:
-        if p is not None:
-            key += (p._version, p.data_ptr(), p.dtype, p.device)
+_PLAIN = (torch.Tensor, nn.Parameter)
+
+
+def _can_memoise(tensors) -> bool:
+    """Whether :func:`_memoised` may reuse a memo: plain CPU tensors, no parameter that
+    autograd tracks, and no tracing (torch.compile / export) or functorch transform."""
+    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
+        return False
+    grad = torch.is_grad_enabled()
+    for t in tensors:
+        if type(t) not in _PLAIN or t.device.type != "cpu" or (grad and t.requires_grad):
+            return False
+    return True
+
+
+def _memoised(owner: nn.Module, tag, tensors, build):
+    """``build()``, memoised on ``owner`` while no parameter needs a gradient.
+
+    ``build`` must be a deterministic function of the values of ``tensors`` (parameters
+    and constant buffers; None entries are skipped).  One slot per ``tag`` (e.g. the
+    dense and the Fourier weights, so alternating paths -- autocast on and off -- do not
+    rebuild).  A memo is reused only if every tensor has the same dtype, device and shape
+    and is ``torch.equal`` to a snapshot (a copy) taken when the memo was built -- so it
+    is correct however a parameter was changed: optimizer steps, ``load_state_dict``,
+    ``p.copy_``, ``p.data.mul_`` (the EMA idiom, which bypasses the version counter),
+    writes through ``numpy()`` aliases, ``.to()``.  Comparing costs one read of the
+    parameters, a fraction 1/u of building the expanded weight.
+
+    Not memoised (rebuilt every call, so trivially correct): under autograd (the memo
+    is dropped to free memory), under torch.compile / export and functorch transforms,
+    for tensor subclasses, and off the CPU (there the comparison would synchronise the
+    device on every call, which costs more than rebuilding asynchronously).  The memo is
+    built outside inference mode, with autocast disabled (full precision: autocast casts
+    at the use site), so it can later serve a call that tracks gradients of the input."""
+    tensors = [t for t in tensors if t is not None]
+    if not _can_memoise(tensors):
+        if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+            owner.__dict__["_cache"] = None
+            return build()
+        with _no_autocast(tensors):
+            return build()
+    key = tuple((t.dtype, t.device, t.shape) for t in tensors)
     cache = owner.__dict__.get("_cache")
     if cache is None:
         cache = owner.__dict__["_cache"] = {}
     hit = cache.get(tag)
-    if hit is None or hit[0] != key:
-        with torch.no_grad(), torch.autocast(_device_type(params), enabled=False):
-            hit = cache[tag] = (key, build())  # full precision: autocast casts at the use site
-    return hit[1]
+    if hit is not None and hit[0] == key and all(torch.equal(t, s) for t, s in zip(tensors, hit[1])):
+        return hit[2]
+    with torch.inference_mode(False), torch.no_grad(), _no_autocast(tensors):
+        snapshot = tuple(t.detach().clone() for t in tensors)
+        value = build()
+    cache[tag] = (key, snapshot, value)
+    return value
 
 
 def _device_type(params) -> str:
@@ -565,8 +711,25 @@ def _device_type(params) -> str:
     return "cpu"
 
 
+def _no_autocast(params):
+    """Autocast disabled on the parameters' device (a no-op context on devices without
+    autocast, e.g. ``meta``)."""
+    dev = _device_type(params)
+    if _autocast_available(dev):
+        return torch.autocast(dev, enabled=False)
+    return contextlib.nullcontext()
+
+
+def _autocast_available(dev: str) -> bool:
+    check = getattr(torch.amp, "is_autocast_available", None)
+    return dev in ("cpu", "cuda") if check is None else bool(check(dev))
+
+
 def RegularLinear(in_fields: int, out_fields: int, u: int, bias: bool = True, path: str = "auto") -> EquivariantLinear:
     """Shorthand for ``EquivariantLinear(Rep(f"{in_fields}xreg", u), Rep(f"{out_fields}xreg", u))``:
-    the block-circulant regular -> regular layer, input ``(..., in_fields*u)``; ``path``
-    as in :class:`EquivariantLinear` (``"dense"``, ``"fourier"`` or ``"auto"``)."""
+    the block-circulant regular -> regular layer, input ``(..., in_fields*u)`` (fields laid
+    out ``(..., in_fields, u)``), output ``(..., out_fields*u)``, with
+    ``f(rho_reg(g) x) = rho_reg(g) f(x)``; ``path`` as in :class:`EquivariantLinear`
+    (``"dense"``, ``"fourier"`` or ``"auto"``).  ``in_fields``, ``out_fields``: integers >= 1."""
+    in_fields, out_fields = check_int(in_fields, "in_fields"), check_int(out_fields, "out_fields")
     return EquivariantLinear(Rep.regular(u, in_fields), Rep.regular(u, out_fields), bias=bias, path=path)

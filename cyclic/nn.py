@@ -3,6 +3,14 @@
 All modules act on plain tensors with features last.  A token carrying C regular
 fields of C_u has C*u features laid out ``(..., C, u)`` flattened (group index
 fastest); rho_reg(g) acts on it by rolling every field by g (see ``Rep.act``).
+Every module satisfies the contract ``f(rho_in(g) x) = rho_out(g) f(x)`` for all g in
+C_u (acting on every token), to float round-off.
+
+Shapes: token-wise modules take ``(..., C*u)`` with any number of leading dims (none
+included); the attention modules take sequences ``(..., L, C*u)`` with any number of
+leading dims (none included: a single ``(L, C*u)`` sequence), and their context must
+have the same leading dims.  Anything else raises ``ValueError`` naming the expected
+layout -- nothing is broadcast silently.
 
 * :class:`RegularLayerNorm` -- statistics over the whole ``(C, u)`` block, affine
   parameters per field (shared across the group axis).
@@ -21,11 +29,13 @@ fastest); rho_reg(g) acts on it by rolling every field by g (see ``Rep.act``).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .group import check_order
+from .group import check_int, check_order
 from .linear import EquivariantLinear, RegularLinear, _fourier_apply, _fourier_weights, _memoised, circulant_expand
 from .reps import Rep
 
@@ -35,10 +45,60 @@ __all__ = [
 ]
 
 
+def _shape(x):
+    return tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+
+
 def _check_fields(x: torch.Tensor, fields: int, u: int, who: str) -> None:
     if not isinstance(x, torch.Tensor) or x.ndim == 0 or x.shape[-1] != fields * u:
-        shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-        raise ValueError(f"{who} expected features of size {fields} fields x u={u} = {fields * u} on the last axis, got {shape}")
+        raise ValueError(f"{who} expected features of size {fields} fields x u={u} = {fields * u} on the last axis, "
+                         f"i.e. (..., {fields * u}), got {_shape(x)}")
+
+
+def _check_sequence(x: torch.Tensor, fields: int, u: int, who: str) -> None:
+    _check_fields(x, fields, u, who)
+    if x.ndim < 2:
+        raise ValueError(f"{who} expected a sequence (..., L, {fields * u}) with a token axis L, got {_shape(x)} "
+                         f"(a single token is x[..., None, :])")
+
+
+def _check_context(context: torch.Tensor, x: torch.Tensor, width: int, who: str) -> None:
+    if not isinstance(context, torch.Tensor) or context.ndim == 0 or context.shape[-1] != width:
+        raise ValueError(f"{who} expected context (..., S, {width}), got {_shape(context)}")
+    if context.ndim != x.ndim or context.shape[:-2] != x.shape[:-2]:
+        raise ValueError(f"{who} expected context (..., S, {width}) with the same leading dims as the queries "
+                         f"{tuple(x.shape[:-2])} (no broadcasting), got context {tuple(context.shape)} for queries "
+                         f"{tuple(x.shape)}")
+
+
+def _check_mask(mask, lead, heads: int, L: int, S: int, who: str) -> None:
+    """attn_mask: ``(L, S)`` or ``(*lead, heads, L, S)`` with size-1 axes allowed, i.e.
+    broadcastable to the score shape without enlarging it."""
+    if mask is None:
+        return
+    target = (*lead, heads, L, S)
+    ok = isinstance(mask, torch.Tensor) and mask.ndim in (2, len(target))
+    if ok:
+        try:
+            ok = tuple(torch.broadcast_shapes(mask.shape, target)) == target
+        except RuntimeError:
+            ok = False
+    if not ok:
+        raise ValueError(
+            f"{who}: attn_mask must have shape (L, S) = {(L, S)} or (..., heads, L, S) = {target} (size-1 axes "
+            f"broadcast), got {_shape(mask)}; a per-sample mask (B, L, S) needs its head axis: mask[:, None]")
+
+
+def _check_dropout(p) -> float:
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
+        raise ValueError(f"dropout must be a probability in [0, 1], got {p!r}")
+    return float(p)
+
+
+def _check_fn(fn, who: str):
+    if not callable(fn):
+        raise ValueError(f"{who} needs an elementwise callable fn (e.g. torch.nn.functional.gelu), got {fn!r}")
+    return fn
 
 
 def to_fields(x: torch.Tensor, u: int) -> torch.Tensor:
@@ -49,6 +109,8 @@ def to_fields(x: torch.Tensor, u: int) -> torch.Tensor:
             [3., 4., 5.]])
     """
     u = check_order(u)
+    if not isinstance(x, torch.Tensor) or x.ndim == 0:
+        raise ValueError(f"to_fields expects regular features (..., C*{u}), got {_shape(x)}")
     if x.shape[-1] % u:
         raise ValueError(f"last axis {x.shape[-1]} is not a whole number of regular fields of C_{u} (size {u} each)")
     return x.unflatten(-1, (x.shape[-1] // u, u))
@@ -56,22 +118,33 @@ def to_fields(x: torch.Tensor, u: int) -> torch.Tensor:
 
 def from_fields(x: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`to_fields`: ``(..., C, u)`` -> ``(..., C*u)``."""
+    if not isinstance(x, torch.Tensor) or x.ndim < 2:
+        raise ValueError(f"from_fields expects fields (..., C, u), got {_shape(x)}")
     return x.flatten(-2)
 
 
 class RegularLayerNorm(nn.Module):
     """LayerNorm for ``fields`` regular fields of C_u.
 
-    Input/output ``(..., fields*u)``.  Mean and variance are taken over all
-    ``fields*u`` entries of a token (a permutation of entries within fields leaves
-    them unchanged, so normalisation commutes with rho_reg(g)); the affine weight and
-    bias are per field, shared over the group axis (a per-entry affine would break
-    equivariance).
+    Input/output ``(..., fields*u)`` (fields laid out ``(..., fields, u)``), any leading
+    dims.  Mean and variance are taken over all ``fields*u`` entries of a token (a
+    permutation of entries within fields leaves them unchanged, so normalisation commutes
+    with rho_reg(g): ``f(rho_reg(g) x) = rho_reg(g) f(x)``); the affine weight and bias
+    are per field, shared over the group axis (a per-entry affine would break
+    equivariance).  In CPU inference the expanded affine is memoised like
+    :class:`cyclic.EquivariantLinear`'s weights (checked against a parameter snapshot).
+
+    Args:
+        fields: number of regular fields, an integer >= 1.  u: group order.
+        eps: added to the variance, a finite float >= 0.  affine: learn weight and bias.
     """
 
     def __init__(self, fields: int, u: int, eps: float = 1e-5, affine: bool = True):
         super().__init__()
-        self.fields, self.u, self.eps = fields, check_order(u), eps
+        fields = check_int(fields, "fields")
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not (math.isfinite(eps) and eps >= 0):
+            raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
+        self.fields, self.u, self.eps = fields, check_order(u), float(eps)
         self._shape = (fields * self.u,)
         if affine:
             self.weight = nn.Parameter(torch.ones(fields))
@@ -81,10 +154,14 @@ class RegularLayerNorm(nn.Module):
             self.register_parameter("bias", None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., fields*u)`` -> ``(..., fields*u)``."""
         if not (isinstance(x, torch.Tensor) and x.shape[-1:] == self._shape):
             _check_fields(x, self.fields, self.u, "RegularLayerNorm")
         params = self._parameters  # {"weight", "bias"}: read directly, this runs on every call
-        w, b = params["weight"], params["bias"]
+        if "weight" in params and "bias" in params:
+            w, b = params["weight"], params["bias"]
+        else:  # a parametrization or pruning hook replaced a parameter: read it as forward does
+            w, b = self.weight, self.bias
         if w is None:
             return F.layer_norm(x, self._shape, eps=self.eps)
         # per-field affine = per-entry affine with each field's value repeated u times,
@@ -95,7 +172,7 @@ class RegularLayerNorm(nn.Module):
             C, u = self.fields, self.u
             y = F.layer_norm(x.unflatten(-1, (C, u)), (C, u), w[:, None].expand(C, u), b[:, None].expand(C, u), self.eps)
             return y.flatten(-2)
-        w, b = _memoised(self, "affine", params.values(), self._affine)
+        w, b = _memoised(self, "affine", (w, b), self._affine)
         return F.layer_norm(x, self._shape, w, b, self.eps)
 
     def _affine(self):
@@ -105,35 +182,61 @@ class RegularLayerNorm(nn.Module):
 class RegularAdaLayerNorm(nn.Module):
     """Adaptive LayerNorm on regular fields (DiT's adaLN, equivariant form).
 
-    ``forward(x, cond)``: ``x`` ``(B, L, fields*u)``, ``cond`` ``(B, cond_dim)`` invariant
-    (e.g. the flow-time embedding).  ``y = LN(x) * (1 + scale) + shift`` with
-    ``scale, shift`` of shape ``(B, fields)`` predicted from ``cond`` by a plain linear
-    layer and broadcast over the group axis -- an invariant per-field affine, hence
-    equivariant.  Zero-initialised so it starts as a plain LayerNorm.
+    ``forward(x, cond)``: ``x`` ``(..., L, fields*u)`` (fields laid out
+    ``(..., L, fields, u)``), ``cond`` invariant (e.g. the flow-time embedding), either
+    ``(..., cond_dim)`` -- one vector per sequence, broadcast over the L tokens (the
+    leading dims must equal ``x.shape[:-2]``; DiT's ``(B, L, D)`` with ``(B, cond_dim)``)
+    -- or ``(..., L, cond_dim)`` -- one per token (leading dims ``x.shape[:-1]``).  A
+    single token ``x`` ``(fields*u,)`` takes ``cond`` ``(cond_dim,)``.  Any other shape
+    raises ``ValueError`` (no silent broadcasting).
+
+    ``y = LN(x) * (1 + scale) + shift`` with ``scale, shift`` per field predicted from
+    ``cond`` by a plain linear layer and broadcast over the group axis -- an invariant
+    per-field affine, hence ``f(rho_reg(g) x, cond) = rho_reg(g) f(x, cond)``.
+    Zero-initialised so it starts as a plain LayerNorm.
     """
 
     def __init__(self, fields: int, u: int, cond_dim: int, eps: float = 1e-5):
         super().__init__()
-        self.fields, self.u = fields, check_order(u)
+        self.fields, self.u = check_int(fields, "fields"), check_order(u)
+        self.cond_dim = check_int(cond_dim, "cond_dim")
         self.norm = RegularLayerNorm(fields, u, eps=eps, affine=False)
-        self.proj = nn.Linear(cond_dim, 2 * fields)
+        self.proj = nn.Linear(self.cond_dim, 2 * self.fields)
         nn.init.zeros_(self.proj.weight)
         nn.init.zeros_(self.proj.bias)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.proj(F.silu(cond)).chunk(2, dim=-1)  # (B, fields) each
-        y = to_fields(self.norm(x), self.u)  # (B, L, fields, u)
+        _check_fields(x, self.fields, self.u, "RegularAdaLayerNorm")
+        if not isinstance(cond, torch.Tensor) or cond.ndim == 0 or cond.shape[-1] != self.cond_dim:
+            raise ValueError(f"RegularAdaLayerNorm expected cond (..., {self.cond_dim}), got {_shape(cond)}")
+        lead = cond.shape[:-1]
+        if lead == x.shape[:-1]:
+            per_token = True
+        elif x.ndim >= 2 and lead == x.shape[:-2]:
+            per_token = False
+        else:
+            raise ValueError(
+                f"RegularAdaLayerNorm: cond {tuple(cond.shape)} does not match x {tuple(x.shape)}: expected cond "
+                f"{(*x.shape[:-2], self.cond_dim)} (one per sequence) or {(*x.shape[:-1], self.cond_dim)} (one per token)")
+        scale, shift = self.proj(F.silu(cond)).chunk(2, dim=-1)  # (..., [L,] fields) each
+        if per_token:
+            scale, shift = scale[..., None], shift[..., None]  # (..., L, fields, 1)
+        else:
+            scale, shift = scale[..., None, :, None], shift[..., None, :, None]  # (..., 1, fields, 1)
+        y = to_fields(self.norm(x), self.u)  # (..., L, fields, u)
         # y * (1 + scale) + shift in one fused op
-        return from_fields(torch.addcmul(shift[:, None, :, None], y, 1 + scale[:, None, :, None]))
+        return from_fields(torch.addcmul(shift, y, 1 + scale))
 
 
 class PointwiseNonlinearity(nn.Module):
     """Apply an elementwise function (default GELU) to regular features; equivariant
-    because rho_reg(g) only permutes coordinates.  Shape-preserving ``(..., C*u)``."""
+    because rho_reg(g) only permutes coordinates: ``fn(rho_reg(g) x) = rho_reg(g) fn(x)``.
+    Shape-preserving ``(..., C*u)``, any leading dims.  ``fn`` must act entry by entry
+    (ReLU, GELU, SiLU, ...); a function mixing entries (softmax) is not equivariant."""
 
     def __init__(self, fn=F.gelu):
         super().__init__()
-        self.fn = fn
+        self.fn = _check_fn(fn, "PointwiseNonlinearity")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fn(x)
@@ -141,12 +244,13 @@ class PointwiseNonlinearity(nn.Module):
 
 class RegularMLP(nn.Module):
     """Two-layer block-circulant MLP on regular fields: ``(..., in_fields*u)`` ->
-    ``(..., out_fields*u)`` through ``hidden_fields`` and a pointwise nonlinearity."""
+    ``(..., out_fields*u)`` (fields laid out ``(..., C, u)``, any leading dims) through
+    ``hidden_fields`` and a pointwise nonlinearity; ``f(rho_reg(g) x) = rho_reg(g) f(x)``."""
 
     def __init__(self, in_fields: int, hidden_fields: int, out_fields: int, u: int, fn=F.gelu, path: str = "auto"):
         super().__init__()
-        self.fc1 = RegularLinear(in_fields, hidden_fields, u, path=path)
-        self.act = PointwiseNonlinearity(fn)
+        self.fc1 = RegularLinear(in_fields, check_int(hidden_fields, "hidden_fields"), u, path=path)
+        self.act = PointwiseNonlinearity(_check_fn(fn, "RegularMLP"))
         self.fc2 = RegularLinear(hidden_fields, out_fields, u, path=path)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -154,40 +258,49 @@ class RegularMLP(nn.Module):
 
 
 def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
-    # (B, L, heads * dh) -> (B, heads, L, dh); with field-major layout a contiguous
-    # chunk of the feature axis is a whole number of fields.
-    return x.unflatten(-1, (heads, x.shape[-1] // heads)).transpose(1, 2)
+    # (..., L, heads * dh) -> (..., heads, L, dh) for any leading dims; with the field-major
+    # layout a contiguous chunk of the feature axis is a whole number of fields.
+    return x.unflatten(-1, (heads, x.shape[-1] // heads)).transpose(-3, -2)
 
 
 def _merge_heads(x: torch.Tensor) -> torch.Tensor:
-    return x.transpose(1, 2).flatten(-2)
+    # (..., heads, L, dh) -> (..., L, heads * dh)
+    return x.transpose(-3, -2).flatten(-2)
 
 
 class RegularMultiheadAttention(nn.Module):
     """Multi-head attention between regular-field tokens (self or cross).
 
-    ``forward(x, context=None, attn_mask=None)``: queries ``x`` ``(B, L, fields*u)``,
-    keys/values ``context`` ``(B, S, kv_fields*u)`` (defaults to ``x``).  Q, K, V and the
-    output projection are block-circulant; each head owns ``fields/heads`` whole
-    fields, so its score q.k = sum_g q[g].k[g] is the geometric inner product and is
-    invariant; the output then transforms like V: equivariant.  ``attn_mask`` is
-    passed to ``scaled_dot_product_attention`` (bool, True = attend, shape
-    broadcastable to ``(B, heads, L, S)``).
+    ``forward(x, context=None, attn_mask=None)``: queries ``x`` ``(..., L, fields*u)``,
+    keys/values ``context`` ``(..., S, kv_fields*u)`` (defaults to ``x``) with the same
+    leading dims (any number, none included); output ``(..., L, fields*u)``; fields laid
+    out ``(..., C, u)``.  Q, K, V and the output projection are block-circulant; each head
+    owns ``fields/heads`` whole fields, so its score q.k = sum_g q[g].k[g] is the geometric
+    inner product and is invariant; the output then transforms like V: with g acting on
+    every token of x and context, ``f(rho(g) x, rho(g) c) = rho(g) f(x, c)``.
+    ``attn_mask`` is passed to ``scaled_dot_product_attention`` (bool, True = attend, or
+    additive float), shape ``(L, S)`` or ``(..., heads, L, S)`` with size-1 axes allowed;
+    other shapes raise ``ValueError``.
 
     In self-attention (no ``context``, or ``context is x``) Q, K and V are computed by
     one fused block-circulant layer whose weight is the concatenation of the three
     (``cat([q.weight, k.weight, v.weight])`` along the output fields; same function,
     same parameters and ``state_dict``), executed on the path of ``self.q`` (``path``:
     see :class:`cyclic.EquivariantLinear`).
+
+    Args: fields, heads, kv_fields: integers >= 1, heads dividing fields; u: group
+    order; dropout: attention dropout probability in [0, 1] (training only).
     """
 
     def __init__(self, fields: int, heads: int, u: int, kv_fields: int | None = None, dropout: float = 0.0,
                  path: str = "auto"):
         super().__init__()
-        kv_fields = fields if kv_fields is None else kv_fields
+        fields, heads = check_int(fields, "fields"), check_int(heads, "heads")
+        kv_fields = fields if kv_fields is None else check_int(kv_fields, "kv_fields")
         if fields % heads:
             raise ValueError(f"heads must split on field boundaries: {fields} fields is not divisible by {heads} heads")
-        self.fields, self.kv_fields, self.heads, self.u, self.dropout = fields, kv_fields, heads, check_order(u), dropout
+        self.fields, self.kv_fields, self.heads, self.u = fields, kv_fields, heads, check_order(u)
+        self.dropout = _check_dropout(dropout)
         self.q = RegularLinear(fields, fields, u, path=path)
         self.k = RegularLinear(kv_fields, fields, u, path=path)
         self.v = RegularLinear(kv_fields, fields, u, path=path)
@@ -196,8 +309,10 @@ class RegularMultiheadAttention(nn.Module):
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None, attn_mask=None) -> torch.Tensor:
         self_attn = context is None or context is x
         context = x if context is None else context
-        _check_fields(x, self.fields, self.u, "RegularMultiheadAttention query")
+        _check_sequence(x, self.fields, self.u, "RegularMultiheadAttention query")
         _check_fields(context, self.kv_fields, self.u, "RegularMultiheadAttention context")
+        _check_context(context, x, self.kv_fields * self.u, "RegularMultiheadAttention")
+        _check_mask(attn_mask, x.shape[:-2], self.heads, x.shape[-2], context.shape[-2], "RegularMultiheadAttention")
         if self_attn and self.kv_fields == self.fields and all(m.bias is not None for m in (self.q, self.k, self.v)):
             q, k, v = self._qkv(x).chunk(3, dim=-1)
         else:
@@ -224,30 +339,38 @@ class RegularMultiheadAttention(nn.Module):
 class InvariantQKAttention(nn.Module):
     """Cross-attention from regular-field queries to invariant context tokens.
 
-    ``forward(x, context, attn_mask=None)``: ``x`` ``(B, L, fields*u)`` regular,
-    ``context`` ``(B, S, ctx_dim)`` invariant.  Q = pool(x) projected to ``qk_dim``
-    trivial channels (regular -> trivial), K = plain linear of the context (trivial ->
-    trivial), V = context broadcast to regular fields (trivial -> regular); scores and V
-    are invariant, so the output is invariant and adding it to an equivariant residual
-    stream keeps it equivariant (paper Sec. 3.3, Q/K "projected to the trivial
-    representation ... while V remains in regular representation").
+    ``forward(x, context, attn_mask=None)``: ``x`` ``(..., L, fields*u)`` regular (fields
+    laid out ``(..., C, u)``), ``context`` ``(..., S, ctx_dim)`` invariant, same leading
+    dims (any number, none included); output ``(..., L, fields*u)``.  Q = pool(x)
+    projected to ``qk_dim`` trivial channels (regular -> trivial), K = plain linear of the
+    context (trivial -> trivial), V = context broadcast to regular fields (trivial ->
+    regular); scores and V are invariant, so the output is invariant,
+    ``f(rho_reg(g) x, c) = f(x, c)``, and adding it to an equivariant residual stream
+    keeps it equivariant (paper Sec. 3.3, Q/K "projected to the trivial representation
+    ... while V remains in regular representation").  ``attn_mask`` as in
+    :class:`RegularMultiheadAttention`.
     """
 
     def __init__(self, fields: int, heads: int, u: int, ctx_dim: int, qk_dim: int | None = None, dropout: float = 0.0):
         super().__init__()
-        qk_dim = fields if qk_dim is None else qk_dim
+        fields, heads, ctx_dim = check_int(fields, "fields"), check_int(heads, "heads"), check_int(ctx_dim, "ctx_dim")
+        qk_dim = fields if qk_dim is None else check_int(qk_dim, "qk_dim")
         if qk_dim % heads or fields % heads:
             raise ValueError(f"qk_dim={qk_dim} and fields={fields} must both be divisible by heads={heads}")
-        self.fields, self.heads, self.u, self.ctx_dim, self.dropout = fields, heads, check_order(u), ctx_dim, dropout
+        self.fields, self.heads, self.u, self.ctx_dim = fields, heads, check_order(u), ctx_dim
+        self.dropout = _check_dropout(dropout)
         self.q = EquivariantLinear(Rep.regular(u, fields), Rep.trivial(u, qk_dim))
         self.k = nn.Linear(ctx_dim, qk_dim)
         self.v = EquivariantLinear(Rep.trivial(u, ctx_dim), Rep.regular(u, fields))
         self.out = RegularLinear(fields, fields, u)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor, attn_mask=None) -> torch.Tensor:
-        _check_fields(x, self.fields, self.u, "InvariantQKAttention query")
-        if context.shape[-1] != self.ctx_dim:
-            raise ValueError(f"InvariantQKAttention expected invariant context with last axis {self.ctx_dim}, got {tuple(context.shape)}")
+        _check_sequence(x, self.fields, self.u, "InvariantQKAttention query")
+        if not isinstance(context, torch.Tensor) or context.ndim == 0 or context.shape[-1] != self.ctx_dim:
+            raise ValueError(f"InvariantQKAttention expected invariant context with last axis {self.ctx_dim}, "
+                             f"i.e. (..., S, {self.ctx_dim}), got {_shape(context)}")
+        _check_context(context, x, self.ctx_dim, "InvariantQKAttention")
+        _check_mask(attn_mask, x.shape[:-2], self.heads, x.shape[-2], context.shape[-2], "InvariantQKAttention")
         q, k, v = (_split_heads(t, self.heads) for t in (self.q(x), self.k(context), self.v(context)))
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
                                            dropout_p=self.dropout if self.training else 0.0)
@@ -255,7 +378,8 @@ class InvariantQKAttention(nn.Module):
 
 
 class GroupPool(nn.Module):
-    """Pool regular fields over the group axis: ``(..., C*u)`` -> ``(..., C)`` invariants.
+    """Pool regular fields over the group axis: ``(..., C*u)`` -> ``(..., C)`` invariants
+    (fields laid out ``(..., C, u)``, any leading dims): ``f(rho_reg(g) x) = f(x)``.
 
     ``mode="mean"`` or ``"max"``; both are invariant because rho_reg(g) permutes the
     u entries of each field.

@@ -39,7 +39,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from .group import check_element, check_order
+from .group import check_element, check_int, check_order
 
 __all__ = ["Irrep", "Rep", "regular_to_irreps_basis", "block_matrix"]
 
@@ -56,6 +56,11 @@ class Irrep:
 
     kind: str
     w: int = 0
+
+    def __post_init__(self):
+        if self.kind not in ("irrep", "rot", "reg"):
+            raise ValueError(f"Irrep kind must be 'irrep', 'rot' or 'reg', got {self.kind!r}")
+        object.__setattr__(self, "w", 0 if self.kind == "reg" else check_int(self.w, "frequency w", 0))
 
     def dim(self, u: int) -> int:
         """Dimension of the block for the group order u."""
@@ -147,18 +152,18 @@ class Rep:
     # -- constructors -------------------------------------------------------------
     @classmethod
     def trivial(cls, u: int, mult: int = 1) -> "Rep":
-        """``mult`` copies of rho_0 (invariant scalars)."""
-        return cls(f"{mult}x0", u)
+        """``mult`` copies of rho_0 (invariant scalars); ``mult`` an integer >= 0."""
+        return cls(f"{check_int(mult, 'multiplicity', 0)}x0", u)
 
     @classmethod
     def regular(cls, u: int, mult: int = 1) -> "Rep":
-        """``mult`` regular fields, laid out ``(mult, u)`` field-major."""
-        return cls(f"{mult}xreg", u)
+        """``mult`` regular fields, laid out ``(..., mult, u)`` field-major; ``mult`` >= 0."""
+        return cls(f"{check_int(mult, 'multiplicity', 0)}xreg", u)
 
     @classmethod
     def irrep(cls, u: int, w: int, mult: int = 1) -> "Rep":
         """``mult`` copies of the real irrep rho_w, 0 <= w <= u//2."""
-        return cls(f"{mult}x{w}", u)
+        return cls(f"{check_int(mult, 'multiplicity', 0)}x{check_int(w, 'frequency w', 0)}", u)
 
     # -- basic properties ----------------------------------------------------------
     @property
@@ -227,7 +232,10 @@ class Rep:
         """Apply rho(g) to ``x`` of shape ``(..., dim)``: returns ``x @ rho(g).T``.
 
         Regular blocks are applied as cyclic shifts (``torch.roll``), which is exact
-        and cheap; other blocks as small matrix products.
+        and cheap; other blocks as small matrix products (in float64 precision for
+        float64 ``x``).  Integer (and bool) tensors are accepted only where rho(g) has
+        integer entries (permutations, quarter turns); otherwise ``ValueError`` -- the
+        matrix would be truncated to integers.
         """
         self.check(x)
         g = check_element(g, self.u)
@@ -238,7 +246,12 @@ class Rep:
                 xb = torch.roll(xb.unflatten(-1, (m, self.u)), shifts=g, dims=-1).flatten(-2)
             else:
                 d = b.dim(self.u)
-                M = torch.tensor(b.matrices(self.u)[g], dtype=x.dtype, device=x.device)
+                Mg = b.matrices(self.u)[g]
+                if not (x.is_floating_point() or x.is_complex()) and not np.array_equal(Mg, np.round(Mg)):
+                    raise ValueError(
+                        f"rho({g}) of the block {b.token()} of C_{self.u} has non-integer entries; act on a floating "
+                        f"tensor, not {x.dtype}")
+                M = torch.tensor(Mg, dtype=x.dtype, device=x.device)
                 xb = (xb.unflatten(-1, (m, d)) @ M.T).flatten(-2)
             parts.append(xb)
         return torch.cat(parts, dim=-1) if parts else x

@@ -66,6 +66,15 @@ def _merge_heads(t):
     return t.transpose(1, 2).flatten(-2)
 
 
+def clear_context_memos(module: nn.Module) -> None:
+    """Drop every :func:`memo_context_kv` memo under ``module``: a policy calls this at the start
+    and end of each action chunk, so a memo never outlives the chunk it was made for (and never
+    sees a parameter changed between chunks, however it was changed)."""
+    for m in module.modules():
+        if m.__dict__.get("_kv_memo") is not None:
+            m._kv_memo = None
+
+
 def memo_context_kv(owner, ctx, modules, project):
     """``project(ctx)`` -- the cross-attention keys/values of the (constant) context -- memoised
     on ``owner`` across the Euler steps of one action chunk.

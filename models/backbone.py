@@ -297,7 +297,7 @@ class Backbone(nn.Module):
         import safeio
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"backbone weights not found: {path} (pretrain with `python -m models.pretrain`)")
+            raise FileNotFoundError(f"backbone weights not found: {path} (pretrain with `python3 -m experiments.pretrain_backbone`)")
         tensors, meta = safeio.load_safetensors(path)
         return cls.from_state(tensors, meta.get("config"), str(path), vit=vit)
 

@@ -42,7 +42,7 @@ from torch import nn
 
 from cyclic import EquivariantLinear, Rep, circular_mask, rotate_image
 
-from .actor import ACTION_REPS, STATE_REP, EquiActor
+from .actor import ACTION_REPS, STATE_REP, EquiActor, clear_context_memos
 from .backbone import Backbone
 from .baseline import BaselineDiT
 from .normalize import Normalizer
@@ -58,37 +58,48 @@ VARIANTS = ("baseline", "equiactor", "equivla")
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
 
 
+def _opt(default, help: str, **kw):
+    """A config field with its help text (train.py's command line is generated from these)."""
+    if callable(default) and not kw:
+        return field(default_factory=default, metadata={"help": help})
+    return field(default=default, metadata={"help": help, **kw})
+
+
 @dataclass
 class PolicyConfig:
-    """Everything needed to rebuild a policy (JSON-serialisable via ``dataclasses.asdict``)."""
-    variant: str = "equivla"
-    group_order: int = 8
-    control: str = "relative"
-    horizon: int = 16
-    fields: int = 16
-    depth: int = 4
-    heads: int = 4
-    flow_steps: int = 8
-    n_action_steps: int = 8
-    state_rep: str = STATE_REP
-    action_rep: str = ACTION_REPS["relative"]
-    cond_dim: int = 128
-    inv_dim: int = 0          # EquiPerceptor invariant-token width (0: the backbone's width)
-    mask_top: bool = True
-    fa_subset: int = 0        # stochastic frame averaging: 0 = all of G, m = m random elements
-    beta_alpha: float = 1.5
-    beta_beta: float = 1.0
-    beta_s: float = 0.999
-    backbone: dict = field(default_factory=dict)
-    context_pos: bool = True  # add a (equivariant, for EquiVLA) position embedding to the visual context tokens
-    keypoints: int = 8        # spatial-softmax keypoint channels fed to the state token (0 = none)
-    focus_aux: bool = False   # auxiliary head: keypoints -> xy of the object to move and of its destination
-    focus_relative: bool = False  # feed the focus head's prediction minus the gripper xy to the action head
-    focus_oracle: bool = False    # diagnostic upper bound: feed the TRUE focus_xy (privileged) instead of the prediction
+    """Everything needed to rebuild a policy (JSON-serialisable via ``dataclasses.asdict``); the
+    defaults are the main job's.  Validated in ``__post_init__``; saved in every policy directory
+    and read back verbatim (nothing is re-derived when a policy is loaded)."""
+    variant: str = _opt("equivla", "policy variant: baseline | equiactor | equivla")
+    group_order: int = _opt(8, "u of the rotation group C_u")
+    control: str = _opt("relative", "action parameterisation: relative | absolute")
+    horizon: int = _opt(16, "action chunk length H")
+    fields: int = _opt(16, "regular fields (width / u) of the action head")
+    depth: int = _opt(4, "action-head blocks")
+    heads: int = _opt(4, "attention heads (must divide fields)")
+    flow_steps: int = _opt(8, "Euler steps of the flow-matching sampler")
+    n_action_steps: int = _opt(8, "actions executed per chunk before re-planning (1..horizon)")
+    state_rep: str = _opt(STATE_REP, "representation of the state vector (sim.STATE_REP)")
+    action_rep: str = _opt("", "representation of an action ('' = the one of --control, sim.ACTION_REPS)")
+    cond_dim: int = _opt(128, "width of the flow-time conditioning")
+    inv_dim: int = _opt(0, "EquiPerceptor invariant-token width (0 = the backbone's width)")
+    mask_top: bool = _opt(True, "multiply the top image by the inscribed-disk mask (every variant)")
+    fa_subset: int = _opt(0, "stochastic frame averaging: 0 = all of G, m = m random elements")
+    beta_alpha: float = _opt(1.5, "flow-time Beta(alpha, beta) distribution: alpha")
+    beta_beta: float = _opt(1.0, "flow-time Beta(alpha, beta) distribution: beta")
+    beta_s: float = _opt(0.999, "flow time k = (s - b) / s: s")
+    backbone: dict = _opt(dict, "the frozen backbone's config (Backbone.config(); set when the policy is built)")
+    context_pos: bool = _opt(True, "add a (equivariant, for EquiVLA) position embedding to the visual context tokens")
+    keypoints: int = _opt(8, "spatial-softmax keypoint channels fed to the state token (0 = none)")
+    focus_aux: bool = _opt(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
+    focus_relative: bool = _opt(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
+    focus_oracle: bool = _opt(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
 
     def __post_init__(self):
         """Validate every field (a ``ValueError`` names the field, the value and what is allowed)."""
         validate_config(self, POLICY_RULES)
+        if not self.action_rep:  # the control mode's own: stored explicitly from here on
+            self.action_rep = ACTION_REPS[self.control]
         if self.n_action_steps > self.horizon:
             raise ValueError(f"n_action_steps={self.n_action_steps} must be <= horizon={self.horizon} "
                              f"(a chunk has only horizon actions)")
@@ -119,6 +130,8 @@ def validate_config(cfg, rules: dict) -> None:
     the value and what is allowed -- the one place every setting is validated."""
     for name, (kind, allowed) in rules.items():
         v = getattr(cfg, name)
+        if kind == "any":
+            continue
         if kind == "bool":
             ok, what = isinstance(v, bool), "true or false"
         elif kind == "choice":
@@ -138,7 +151,7 @@ POLICY_RULES = {
     "variant": ("choice", VARIANTS), "group_order": ("int", (1, 64)), "control": ("choice", ("relative", "absolute")),
     "horizon": ("int", (1, 256)), "fields": ("int", (1, None)), "depth": ("int", (1, None)), "heads": ("int", (1, None)),
     "flow_steps": ("int", (1, 1000)), "n_action_steps": ("int", (1, 256)), "state_rep": ("str", None),
-    "action_rep": ("str", None), "cond_dim": ("int", (1, None)), "inv_dim": ("int", (0, None)), "mask_top": ("bool", None),
+    "action_rep": ("any", None), "cond_dim": ("int", (1, None)), "inv_dim": ("int", (0, None)), "mask_top": ("bool", None),
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
@@ -464,9 +477,13 @@ class Policy(nn.Module):
             if x.shape != (B, H, A):
                 raise ValueError(f"noise must be (B={B}, {H}, {A}), got {tuple(x.shape)}")
         K = self.config.flow_steps
-        for i in range(K):
-            k = torch.full((B,), i / K, device=s.device)
-            x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn, extra) / K
+        clear_context_memos(self.actor)  # the context K/V memo lives for this chunk only
+        try:
+            for i in range(K):
+                k = torch.full((B,), i / K, device=s.device)
+                x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn, extra) / K
+        finally:
+            clear_context_memos(self.actor)
         return self.action_norm.unnormalize(x)
 
     def reset(self):
@@ -541,32 +558,23 @@ class Policy(nn.Module):
         return {"trainable": tr, "frozen": fr}
 
 
-def build_policy(variant: str = "equivla", group_order: int = 8, control: str = "relative", backbone=None,
-                 horizon: int = 16, fields: int = 16, depth: int = 4, heads: int = 4, flow_steps: int = 8,
-                 n_action_steps: int = 8, state_rep: str = STATE_REP, action_rep: str | None = None, **kw) -> Policy:
+def build_policy(variant: str = "equivla", group_order: int = 8, backbone=None, **kw) -> Policy:
     """Build one of the three variants.  ``backbone``: a :class:`Backbone`, a path to a saved one,
-    or None (a randomly initialised default Backbone -- for tests only).  Extra keyword arguments
-    go to :class:`PolicyConfig` (``cond_dim``, ``inv_dim``, ``mask_top``, ``fa_subset``, ...);
-    ``backbone_kwargs`` configures the default random backbone.
+    or None (a randomly initialised default Backbone -- for tests only).  Keyword arguments are
+    :class:`PolicyConfig` fields (its defaults apply to the rest); ``backbone_kwargs`` configures
+    the default random backbone.
 
     >>> p = build_policy("equiactor", 4, fields=2, depth=1, heads=1, horizon=4, n_action_steps=4,
     ...                  backbone_kwargs=dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2))
     >>> p.variant, p.u, p.config.action_rep
     ('equiactor', 4, '1xR1 + 3x0')
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
-    if control not in ACTION_REPS:
-        raise ValueError(f"control must be one of {sorted(ACTION_REPS)}, got {control!r}")
     bkw = kw.pop("backbone_kwargs", None) or {}
     if backbone is None:
         backbone = Backbone(**bkw)
     elif isinstance(backbone, (str, os.PathLike)):
         backbone = Backbone.load(backbone)
-    cfg = PolicyConfig(variant=variant, group_order=int(group_order), control=control, horizon=horizon, fields=fields,
-                       depth=depth, heads=heads, flow_steps=flow_steps, n_action_steps=n_action_steps,
-                       state_rep=state_rep, action_rep=action_rep or ACTION_REPS[control],
-                       backbone=backbone.config(), **kw)
+    cfg = PolicyConfig(variant=variant, group_order=group_order, backbone=backbone.config(), **kw)
     return Policy(cfg, backbone)
 
 

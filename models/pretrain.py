@@ -1,7 +1,8 @@
 """In-project pretraining of the frozen backbone on simulator frames.
 
-``python -m models.pretrain --data DIR [DIR ...] --steps 1000 --batch 32 --out runs/backbone.safetensors
-[--scenes 3000] [--eval-data HELDOUT_DIR]``
+The library of backbone pretraining (no simulator import: the frames come in as arrays).
+The command line is ``python3 -m experiments.pretrain_backbone``; the frames are built by
+:func:`sim.collect.pretraining_frames`.
 
 Objectives (summed), on batches of (top, wrist, instruction, focus_xy) frames:
 
@@ -16,18 +17,17 @@ Objectives (summed), on batches of (top, wrist, instruction, focus_xy) frames:
   (``"mse"``: the soft-argmax through a learned affine map, MSE only).
 
 The frames should include scenes where the gripper is away from the objects
-(:func:`pretrain_frames` adds :func:`sim.collect.scene_frames` to the demonstrations): in
+(:func:`sim.collect.pretraining_frames` adds :func:`sim.collect.scene_frames` to the demonstrations): in
 demonstrations the gripper sits on the object to move in most frames, and a backbone trained
 on those alone learns to find the gripper (measured at the start of held-out episodes: 9.6-10.1
 cm from the block; with the scenes and the heatmap loss 1.3 cm).
 
 Top frames are rotated by a random element of C_8 (inscribed-disk mask, as the frame-averaged
 perceptor sees them) and ``focus_xy`` is rotated consistently (rho_1).  The heads are discarded;
-the :class:`models.backbone.Backbone` is saved as safetensors + JSON config.
+the :class:`models.backbone.Backbone` is saved as one safetensors file (config in its metadata).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -41,7 +41,7 @@ from cyclic import patch_centers, rotate_all
 
 from .backbone import Backbone
 
-__all__ = ["pretrain_backbone", "PretrainHeads", "main"]
+__all__ = ["pretrain_backbone", "PretrainHeads"]
 
 
 class PretrainHeads(nn.Module):
@@ -237,88 +237,3 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
     bb.eval()
     bb.pretrain_log = curve
     return bb
-
-
-def pretrain_frames(dataset, scenes: int = 3000, seed: int = 0, seed_start: int = 500_000) -> dict:
-    """The pretraining frames: every frame of ``dataset`` (a ``sim.data.DemoDataset``) plus, per
-    task in it, ``scenes`` single-frame full-circle scenes with the gripper anywhere in the
-    workspace (``sim.collect.scene_frames``, seeds ``seed_start + 100000 * i``).  Layout of
-    :func:`pretrain_backbone`'s ``frames`` (``instruction`` per frame)."""
-    from sim.collect import scene_frames
-    parts = {"top": [dataset.top], "wrist": [dataset.wrist], "state": [dataset.state], "focus_xy": [dataset.focus_xy]}
-    instr = [dataset.instructions[int(e)] for e in dataset.frame_episode]
-    for i, t in enumerate(sorted(set(dataset.tasks)) if scenes > 0 else []):
-        sf = scene_frames(t, scenes, seed_start=seed_start + 100_000 * i, image_size=int(dataset.top.shape[1]), seed=seed)
-        for k in parts:
-            parts[k].append(sf[k])
-        instr += sf["instruction"]
-    frames = {k: np.concatenate(v) for k, v in parts.items()}
-    frames["instruction"] = instr
-    return frames
-
-
-def _at_least(lo: int):
-    def f(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
-        return v
-    return f
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m models.pretrain", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--data", nargs="+", required=True, help="sim dataset directories (sim.data.DemoDataset)")
-    ap.add_argument("--steps", type=_at_least(1), default=1000, help="pretraining steps")
-    ap.add_argument("--batch", type=_at_least(1), default=32, help="batch size")
-    ap.add_argument("--lr", type=float, default=1e-3, help="learning rate")
-    ap.add_argument("--seed", type=_at_least(0), default=0, help="seed")
-    ap.add_argument("--out", required=True, help="output .safetensors path (config and digest in its metadata)")
-    ap.add_argument("--threads", type=_at_least(0), default=0, help="torch threads (0 = torch's default)")
-    ap.add_argument("--scenes", type=int, default=3000,
-                    help="extra single-frame scenes per task with the gripper anywhere (0 = demo frames only)")
-    ap.add_argument("--ground-loss", default="heatmap", choices=["heatmap", "mse"])
-    ap.add_argument("--eval-data", nargs="+", default=None,
-                    help="held-out dataset dirs: log the grounding head's error at step 0 of their episodes")
-    ap.add_argument("--ground-near", type=float, default=0.05,
-                    help="metres: down-weight grounding points within this distance of the gripper (0 = off, "
-                         "the behaviour before the option existed)")
-    args = ap.parse_args(argv)
-    if not (math.isfinite(args.lr) and args.lr > 0):
-        ap.error(f"--lr must be a finite number > 0, got {args.lr}")
-    if args.scenes < 0:
-        ap.error(f"--scenes must be >= 0, got {args.scenes}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    from sim.data import DatasetError, DemoDataset
-    try:
-        ds = DemoDataset(args.data)
-        ho = DemoDataset(args.eval_data) if args.eval_data else None
-    except (DatasetError, ValueError) as e:
-        ap.error(f"--data / --eval-data: {e}")
-    t0 = time.time()
-    frames = pretrain_frames(ds, args.scenes, seed=args.seed)
-    print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes; "
-          f"the scenes took {time.time() - t0:.1f} s)")
-    ev = None
-    if args.eval_data:  # the first frame of every held-out episode: the gripper is away from the block
-        fe = np.asarray(ho.frame_episode)
-        first = np.r_[True, fe[1:] != fe[:-1]]
-        ev = dict(top=ho.top[first], wrist=ho.wrist[first], focus_xy=ho.focus_xy[first],
-                  instruction=[ho.instructions[int(e)] for e in fe[first]])
-    bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
-                           ground_near=args.ground_near, ground_loss=args.ground_loss, eval_frames=ev,
-                           image_size=int(ds.top.shape[1]))
-    bb.save(args.out)
-    import safeio
-    safeio.write_json(args.out + ".log.json", {"log": bb.pretrain_log})
-    print(f"saved {args.out} (fingerprint {bb.fingerprint()[:16]})")
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

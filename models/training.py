@@ -18,7 +18,6 @@ are refused before anything is written.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import shutil
 import tempfile
@@ -31,7 +30,7 @@ import safeio
 from .policy import Policy, from_pretrained, save_pretrained
 
 __all__ = ["NonFiniteError", "check_finite_step", "save_training_state", "load_training_state", "latest_checkpoint",
-           "CHECKPOINT_DIR"]
+           "CHECKPOINT_DIR", "policy_of_run", "StageLog"]
 
 CHECKPOINT_DIR = "checkpoint"
 LATEST = "latest.json"
@@ -141,6 +140,68 @@ def load_training_state(out, device="cpu") -> tuple[Policy, dict, dict] | None:
     return policy, {"state": per, "param_groups": state.pop("param_groups")}, state
 
 
-def config_dict(cfg) -> dict:
-    """A (nested) config dataclass as plain JSON-serialisable dicts."""
-    return dataclasses.asdict(cfg)
+class StageLog:
+    """Wall time per stage of a run, appended as JSON lines to ``OUT/log.jsonl``
+    (``{"event": "stage", "stage", "seconds", **info}``) and printed as a table at the end.
+
+    >>> import tempfile; log = StageLog(tempfile.mkdtemp())
+    >>> with log.stage("data"):
+    ...     pass
+    >>> [r["stage"] for r in log.rows]
+    ['data']
+    """
+
+    def __init__(self, out, enabled: bool = True):
+        import time
+        self.path, self.enabled, self.rows, self._time = Path(out) / "log.jsonl", enabled, [], time.perf_counter
+        self.t0 = self._time()
+
+    def event(self, **fields) -> None:
+        import json
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(fields) + "\n")
+
+    def stage(self, name: str, **info):
+        import contextlib
+
+        @contextlib.contextmanager
+        def run():
+            t = self._time()
+            yield info
+            row = {"stage": name, "seconds": round(self._time() - t, 2), **info}
+            self.rows.append(row)
+            self.event(event="stage", **row)
+        return run()
+
+    def elapsed(self) -> float:
+        return self._time() - self.t0
+
+    def table(self) -> str:
+        total = self.elapsed()
+        lines = [f"{'stage':<12} {'seconds':>9} {'share':>6}"]
+        for r in self.rows:
+            lines.append(f"{r['stage']:<12} {r['seconds']:>9.1f} {100 * r['seconds'] / max(total, 1e-9):>5.0f}%")
+        lines.append(f"{'total':<12} {total:>9.1f}")
+        return "\n".join(lines)
+
+
+def policy_of_run(run, device="cpu") -> Policy:
+    """The policy of a run directory -- ``RUN/policy``, or the latest checkpoint's policy of a
+    run stopped before its end -- or of a policy directory itself; always through
+    :func:`models.from_pretrained` (every file verified, nothing outside the directory read).
+    ``policy.run_config["run"]`` is the run's training config."""
+    run = Path(run)
+    if (run / "policy").is_dir():
+        d = run / "policy"
+    elif (run / CHECKPOINT_DIR).is_dir():
+        d = latest_checkpoint(run)
+        if d is None:
+            raise FileNotFoundError(f"{run / CHECKPOINT_DIR} holds no finished checkpoint")
+        d = d / "policy"
+    elif (run / "config.json").is_file() and (run / safeio.MANIFEST).is_file():
+        d = run
+    else:
+        raise FileNotFoundError(f"{run} is not a training run directory (no policy/ or checkpoint/) "
+                                f"nor a policy directory")
+    return from_pretrained(d, device=device)

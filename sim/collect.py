@@ -286,6 +286,24 @@ def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, he
     return res
 
 
+def pretraining_frames(dataset, scenes: int = 3000, seed: int = 0, seed_start: int = 500_000) -> dict:
+    """The pretraining frames: every frame of ``dataset`` (a ``sim.data.DemoDataset``) plus, per
+    task in it, ``scenes`` single-frame full-circle scenes with the gripper anywhere in the
+    workspace (``sim.collect.scene_frames``, seeds ``seed_start + 100000 * i``).  Layout of
+    :func:`models.pretrain.pretrain_backbone`'s ``frames`` (``instruction`` per frame)."""
+    import numpy as np
+    parts = {"top": [dataset.top], "wrist": [dataset.wrist], "state": [dataset.state], "focus_xy": [dataset.focus_xy]}
+    instr = [dataset.instructions[int(e)] for e in dataset.frame_episode]
+    for i, t in enumerate(sorted(set(dataset.tasks)) if scenes > 0 else []):
+        sf = scene_frames(t, scenes, seed_start=seed_start + 100_000 * i, image_size=int(dataset.top.shape[1]), seed=seed)
+        for k in parts:
+            parts[k].append(sf[k])
+        instr += sf["instruction"]
+    frames = {k: np.concatenate(v) for k, v in parts.items()}
+    frames["instruction"] = instr
+    return frames
+
+
 def narrow_kwargs(sector_deg=None, yaw_range_deg=None) -> dict:
     """Env kwargs for a restricted scene distribution, from angles in degrees (each range two
     finite numbers LO < HI at most 360 apart)."""

@@ -42,6 +42,9 @@ index, shards and temporary files is refused by the writer (:func:`inspect_dir`)
 
 Seeds convention: demonstrations use seeds 0 .. 999_999 (``sim.TRAIN_SEED_MAX``); evaluation
 uses seeds from ``sim.EVAL_SEED_BASE = 1_000_000``.
+
+Why one file of over 500 lines: the on-disk format (writer, index, shards, their
+validation) and its reader must agree field by field; they are kept side by side.
 """
 from __future__ import annotations
 

@@ -38,6 +38,10 @@ float32 (the actually executed command in both parameterisations, after clipping
 
 Seeds convention: demonstration/training seeds are 0 .. 999_999; evaluation seeds start at
 ``EVAL_SEED_BASE = 1_000_000``.
+
+Why one file of over 500 lines: the task specs, the scene builder calls, the action
+parameterisations, the rotation operator and the gymnasium env are one contract (spaces,
+rotation rules, seeds) that is read together.
 """
 from __future__ import annotations
 

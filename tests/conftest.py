@@ -1,9 +1,5 @@
-import os
-import sys
-
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
 # Group orders every equivariance property is tested over (odd and even, the paper's 4/8/16).

@@ -135,13 +135,14 @@ def test_pretrain_heatmap_grounding_learns_and_reports_heldout_error():
 
 
 def test_pretrain_cli_adds_scenes_and_logs_heldout_error(tmp_path, capsys):
-    """``python -m models.pretrain --scenes N --eval-data DIR``: the demo frames plus N scenes
+    """``python -m experiments.pretrain_backbone --scenes N --eval-data DIR``: the demo frames plus N scenes
     per task are pretrained on, the held-out step-0 grounding error is in the saved log, and the
     backbone loads back."""
     import json
 
     import sim
-    from models.pretrain import main, pretrain_frames
+    from experiments.pretrain_backbone import main
+    from sim.collect import pretraining_frames as pretrain_frames
     from sim.data import DemoDataset
     d = tmp_path / "place"
     sim.collect.collect("place", 2, d, workers=1, progress=False)

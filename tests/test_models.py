@@ -184,7 +184,7 @@ def test_equiactor_variant_exact_with_fixed_context():
     """Base VLA + EquiActor: equivariant to float precision when the (invariant) context is held
     fixed, i.e. only state and noise rotate (Cor. e2e with Delta = 0).  Built without spatial
     keypoints: those are rho_1 vectors of the image, not invariant context."""
-    p = _policy("equiactor", 8, keypoints=0)
+    p = _policy("equiactor", 8, keypoints=0, focus_aux=False, focus_relative=False)
     obs = _obs()
     feats = p.encode_frames(obs["top"], obs["wrist"])
     noise = torch.randn(2, 4, 5)

@@ -151,9 +151,9 @@ def test_noise_samples_and_focus_aux(variant):
     with pytest.raises(ValueError, match="noise_samples"):
         p(b, noise_samples=0)
     with pytest.raises(ValueError, match="keypoints"):
-        _policy(variant, keypoints=0, focus_aux=True)
+        _policy(variant, keypoints=0, focus_aux=True, focus_relative=False)
     with pytest.raises(ValueError, match="focus_aux"):
-        _policy(variant, keypoints=2, focus_relative=True)
+        _policy(variant, keypoints=2, focus_aux=False, focus_relative=True)
     assert p.predict_action_chunk(b).shape == (3, 4, 5)
     if variant == "equivla":
         p.eval()
@@ -180,4 +180,4 @@ def test_focus_oracle_diagnostic():
     with pytest.raises(ValueError, match="focus_xy"):
         p.predict_action_chunk({k: v for k, v in b.items() if k != "focus_xy"})
     with pytest.raises(ValueError, match="focus_relative"):
-        _policy("baseline", keypoints=2, focus_aux=True, focus_oracle=True)
+        _policy("baseline", keypoints=2, focus_aux=True, focus_relative=False, focus_oracle=True)

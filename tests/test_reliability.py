@@ -15,7 +15,6 @@ import torch
 import safeio
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import train  # noqa: E402
 from models import Policy, build_policy  # noqa: E402
@@ -313,7 +312,7 @@ def test_eval_refuses_bad_input_before_work(tmp_path, capsys):
 
 @pytest.mark.parametrize("cmd", [["train.py"], ["eval.py"], ["eval.py", "success"], ["eval.py", "rotation"],
                                  ["eval.py", "orientation-shift"], ["eval.py", "equivariance"], ["eval.py", "latency"],
-                                 ["-m", "sim.collect"], ["-m", "models.pretrain"], ["-m", "cyclic.defect"]])
+                                 ["-m", "sim.collect"], ["-m", "experiments.pretrain_backbone"], ["-m", "cyclic.defect"]])
 def test_every_help_works(cmd):
     r = subprocess.run([sys.executable] + cmd + ["--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -347,8 +346,13 @@ def test_a_copied_run_directory_evaluates_and_resumes_with_nothing_else(shared, 
     shutil.copytree(out, moved)
     shutil.rmtree(out)
     capsys.readouterr()
-    ev.main(["success", "--run", str(moved), "--episodes", "1", "--workers", "1", "--json"])
+    ev.main(["success", "--run", str(moved), "--episodes", "1", "--workers", "1", "--json",
+             "--video", str(tmp_path / "video")])
     assert json.loads(capsys.readouterr().out)["results"][str(moved)]["episodes"] == 1
+    import sim
+    from PIL import Image
+    gif = tmp_path / "video" / "pick_place" / f"seed{sim.EVAL_SEED_BASE}.gif"
+    assert Image.open(gif).n_frames > 1
     # resume with no backbone file, no cache and no data at hand: the checkpoint carries the
     # backbone; the demonstrations are recollected from their seeds
     fresh = {"data": str(tmp_path / "d"), "backbone": str(tmp_path / "no-backbone.safetensors"),
@@ -356,3 +360,47 @@ def test_a_copied_run_directory_evaluates_and_resumes_with_nothing_else(shared, 
     train.main(tiny(fresh, moved, steps=4))
     assert step_of(moved) == 4 and not Path(fresh["backbone"]).exists()
     assert "pretraining" not in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------- caches (defect 5, models side)
+
+
+@pytest.mark.parametrize("variant", ["baseline", "equiactor", "equivla"])
+def test_policy_outputs_follow_in_place_parameter_updates(variant):
+    """EMA-style ``p.data`` updates between chunks change the next chunk exactly as a freshly
+    built policy with those weights computes it (no memo -- cyclic's weights, the context K/V --
+    goes stale)."""
+    import copy
+    torch.manual_seed(0)
+    p = build_policy(variant, 4, fields=2, depth=1, heads=1, horizon=4, n_action_steps=2, backbone_kwargs=BK).eval()
+    p.fit_normalizer(torch.randn(20, 6), torch.randn(20, p.action_dim))
+    g = torch.Generator().manual_seed(1)
+    obs = {"top": torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8, generator=g),
+           "wrist": torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8, generator=g),
+           "state": torch.randn(2, 6, generator=g), "instruction": ["put the red block on the blue pad"] * 2}
+    noise = torch.randn(2, 4, p.action_dim, generator=g)
+    p.predict_action_chunk(obs, noise=noise)  # fills every memo
+    with torch.no_grad():
+        for q in p.parameters():
+            if q.requires_grad:
+                q.data.mul_(0.9).add_(0.01)  # the EMA idiom: bypasses the version counter
+    fresh = copy.deepcopy(p)
+    for m in fresh.modules():
+        m.__dict__.pop("_kv_memo", None)
+        m.__dict__.pop("_cache", None)
+    torch.testing.assert_close(p.predict_action_chunk(obs, noise=noise), fresh.predict_action_chunk(obs, noise=noise),
+                               rtol=0, atol=0)
+
+
+def test_run_flags_and_policy_flags_land_where_they_belong(tmp_path):
+    """``--backbone`` is the run's backbone path (a policy's ``backbone`` is the architecture dict
+    set when the policy is built); every policy flag lands in ``cfg.policy``."""
+    cfg = train.parse_args(["--backbone", str(tmp_path / "bb.safetensors"), "--group-order", "4", "--horizon", "8",
+                            "--n-action-steps", "4", "--out", str(tmp_path / "o")])
+    assert cfg.backbone == str(tmp_path / "bb.safetensors") and cfg.policy.backbone == {}
+    assert (cfg.policy.group_order, cfg.policy.horizon, cfg.policy.n_action_steps) == (4, 8, 4)
+    import dataclasses
+
+    from models import PolicyConfig
+    assert {f.name for f in dataclasses.fields(train.Config)} & {f.name for f in dataclasses.fields(PolicyConfig)} \
+        == {"backbone"}  # the one shared name, kept apart on purpose

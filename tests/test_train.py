@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import train  # noqa: E402
 
@@ -47,7 +46,7 @@ def test_smoke_each_variant(shared, variant):
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [1, 2, 3, 4] and all(x["loss"] == x["loss"] for x in lines)
     assert (out / "policy" / "model.safetensors").exists() and (out / "config.json").exists()
-    assert json.loads((out / "config.json").read_text())["config"]["variant"] == variant
+    assert json.loads((out / "config.json").read_text())["config"]["policy"]["variant"] == variant
 
 
 def test_rerun_resumes_and_refuses_incompatible(shared, capsys):
@@ -56,7 +55,7 @@ def test_rerun_resumes_and_refuses_incompatible(shared, capsys):
     train.main(tiny_args(shared, out, steps=4))  # same command with more steps continues
     assert "resumed from" in capsys.readouterr().out
     assert latest_step(out) == 4
-    with pytest.raises(SystemExit, match="group_order: checkpoint has 4, this run asks for 8"):
+    with pytest.raises(SystemExit, match="policy group_order: checkpoint has 4, this run builds 8"):
         train.main(tiny_args(shared, out, steps=6)[:-3] + ["--group-order", "8", "--no-bf16"])
     with pytest.raises(SystemExit, match="variant"):
         train.main(tiny_args(shared, out, "baseline", steps=6))

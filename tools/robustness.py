@@ -16,6 +16,9 @@ that do not pass are listed under "Findings" at the end of the table.
 Rows come in a fixed order; the timing column (and the date in the header) are the only things
 that change from one run to the next.  ``--quick`` runs a fast subset (``Case.quick``), used by
 ``tests/test_robustness_table.py``; without ``--out`` it prints the table on stdout.
+
+Why one file of over 500 lines: most of it is the table of cases (one line each), which
+reads best in one place.
 """
 from __future__ import annotations
 
@@ -116,7 +119,7 @@ def _collect(what, overrides, expect, quick=False, out="<tmp>/collect", **kw):
     return Case(what, tuple(expect), argv=tuple(argv), absent=absent, quick=quick, **kw)
 
 
-PRETRAIN = ("-m", "models.pretrain", "--out", "<tmp>/pretrained.safetensors")
+PRETRAIN = ("-m", "experiments.pretrain_backbone", "--out", "<tmp>/pretrained.safetensors")
 
 
 def _pretrain(what, flags, expect, quick=False, data="<tmp>/missing-data", **kw):
@@ -543,7 +546,7 @@ def _code(text: str) -> str:
 
 LEGEND = """\
 Each row is one process started from the repository root with a {timeout} s timeout: a command
-(`train.py`, `eval.py`, `python3 -m sim.collect`, `python3 -m models.pretrain`,
+(`train.py`, `eval.py`, `python3 -m sim.collect`, `python3 -m experiments.pretrain_backbone`,
 `python3 -m cyclic.defect`) or a library call run by `python3 -c` (the exception it raised is
 caught and reported).  Files live in a fresh temporary directory, shown as `<tmp>`; the checkout
 is shown as `<repo>`.

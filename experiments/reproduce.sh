@@ -1,0 +1,149 @@
+#!/usr/bin/env bash
+# Reproduce RESULTS.md on 2 CPU cores: queues of (train -> evaluate) jobs run two side by side,
+# one thread each.  Every step is resumable: a finished run is not retrained (train.py resumes
+# from its checkpoint and does 0 steps), an existing result file is not recomputed, so the
+# results committed in docs/results/ make a fresh clone skip everything they cover.
+#
+#   bash experiments/reproduce.sh              # everything (many hours on 2 cores)
+#   QUEUE=a bash experiments/reproduce.sh      # only `place` queue a (or b): tables 1, 1d, 2, 4, 5, 6
+#   QUEUE=abs bash experiments/reproduce.sh    # only table 1c, absolute control (two queues; abs-a / abs-b: one)
+#   QUEUE=tasks bash experiments/reproduce.sh  # only table 1b, the four-task policies (two queues;
+#                                              # tasks-a / tasks-b: one) and their focus diagnostic
+#   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
+#
+# `place` runs (tables 1-6): one block, one pad, relative control, 100 demos, 2000 steps, lr 6e-4,
+# C_8, and train.py's defaults: random gripper start (radius 0.10), 2 noise samples per
+# observation, auxiliary focus loss on the keypoints.  Four-task runs (table 1b): 100 demos per
+# task, 3000 steps, a backbone pretrained on the four tasks.  Every evaluation: 50 episodes per
+# task (10 per angle for the sweeps) on evaluation scenes (seeds 1e6+), noise seed 0.
+set -u
+cd "$(dirname "$0")/.."
+COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0"
+source experiments/lib.sh   # train / result / success, resumable, timed into runs/reproduce-times.log
+
+narrow() {  # done (not retrained) once both of its result files exist
+  [ -s "$R/rotation-$(basename "$1").json" ] && [ -s "$R/orientation-$(basename "$1").json" ] && return 0
+  train "$@" --narrow && {
+    result "$R/rotation-$(basename "$1").json" rotation --run "$1" --episodes 10 --workers 1
+    result "$R/orientation-$(basename "$1").json" orientation-shift --run "$1" --episodes 10 --workers 1; }
+}
+# Table 1d, the language ablation: the seed-1 run evaluated with every instruction replaced by ""
+noinstr() { result "$R/success-$(basename "$1")-noinstr.json" success --run "$1" --episodes 50 --workers 1 --instruction ""; }
+
+# ---------------------------------------------------------------- `place` (tables 1, 1c, 1d, 2-6)
+place_setup() {
+  # the demos are shared by both queues: create them before forking
+  local t0=$SECONDS
+  python3 -c "
+from sim.collect import collect
+from sim.env import scene_kwargs
+import pathlib
+for d, kw, c in (('data/place-relative', {'start_radius': 0.1}, 'relative'),
+                 ('data/place-relative-narrow', scene_kwargs(True, 0.1), 'relative'),
+                 ('data/place-absolute', {'start_radius': 0.1}, 'absolute')):
+    if not (pathlib.Path(d) / 'index.json').exists():
+        print(collect('place', 100, d, control=c, env_kwargs=kw, progress=False))
+"
+  stamp "collect $((SECONDS - t0)) s"
+  # The frozen backbone of every `place` run, pretrained as a clean clone's `python3 train.py` does
+  # (train.py's ensure_backbone): the place demos plus 3000 single-frame scenes with the gripper
+  # anywhere (sim.collect.scene_frames, seeds 500000+), heatmap grounding loss, 1000 steps, seed 0.
+  t0=$SECONDS
+  [ -f checkpoints/backbone-scenes.safetensors ] || { python3 -m experiments.pretrain_backbone --data data/place-relative \
+    --steps 1000 --seed 0 --out checkpoints/backbone-scenes.safetensors && stamp "backbone $((SECONDS - t0)) s"; }
+}
+# Queues in priority order: seed 0 of every variant and the rotation-generalisation runs first.
+queue_a() {
+  success runs/place-baseline-s0 --variant baseline --seed 0
+  narrow runs/narrow-baseline --variant baseline
+  success runs/place-equiactor-s0 --variant equiactor --seed 0
+  narrow runs/narrow-equiactor --variant equiactor
+  success runs/place-baseline-s1 --variant baseline --seed 1
+  success runs/place-equiactor-s1 --variant equiactor --seed 1
+  success runs/place-baseline-f0.1 --variant baseline --data-fraction 0.1
+  success runs/place-baseline-f0.4 --variant baseline --data-fraction 0.4
+  noinstr runs/place-baseline-s1
+  noinstr runs/place-equiactor-s1
+  # diagnostic for table 1d: the same run on the demonstrations' own scenes (seeds 0-49)
+  result "$R/success-place-equiactor-s1-demoscenes.json" success --run runs/place-equiactor-s1 --episodes 50 --workers 1 --seed-base 0
+}
+queue_b() {
+  success runs/place-equivla-s0 --variant equivla --seed 0
+  narrow runs/narrow-equivla --variant equivla
+  success runs/place-equivla-s1 --variant equivla --seed 1
+  success runs/place-equivla-f0.1 --variant equivla --data-fraction 0.1
+  success runs/place-equivla-f0.4 --variant equivla --data-fraction 0.4
+  success runs/place-equivla-c4 --variant equivla --group-order 4
+  success runs/place-equivla-c16 --variant equivla --group-order 16
+  # table 5's C_8 reference on the backbone C_16 used (a fresh machine pretrains other weights)
+  success runs/place-equivla-s0-rerun --variant equivla --seed 0
+  noinstr runs/place-equivla-s1
+}
+# Table 1c: absolute control (seed 0; the demos are the same scenes, recorded as absolute poses),
+# in two queues of about equal cost.
+abs_a() { success runs/place-abs-equivla-s0 --variant equivla --seed 0 --control absolute; }
+abs_b() {
+  success runs/place-abs-baseline-s0 --variant baseline --seed 0 --control absolute
+  success runs/place-abs-equiactor-s0 --variant equiactor --seed 0 --control absolute
+}
+place_analyses() {  # cheap, over whatever finished
+  result "$R/equivariance-place.json" equivariance --run runs/place-baseline-s0 --run runs/place-equiactor-s0 \
+    --run runs/place-equivla-s0 --observations 32 --plot "$R/equivariance_polar_place.png"
+}
+
+# ---------------------------------------------------------------- four tasks (table 1b)
+BB="--lr 6e-4 --eval-episodes 0 --backbone checkpoints/backbone-all.safetensors"
+tasks_setup() {
+  # demos (train seeds 0-99) and held-out grounding sets (seeds 900000+), before forking
+  local t0=$SECONDS
+  python3 -c "
+from sim.collect import collect
+import pathlib
+for t in ('place', 'pick_place', 'stack', 'align'):
+    for d, n, s in ((f'data/{t}-relative', 100, 0), (f'data/{t}-heldout', 50, 900000)):
+        if not (pathlib.Path(d) / 'index.json').exists():
+            print(collect(t, n, d, env_kwargs={'start_radius': 0.1}, progress=False, seed_start=s))
+"
+  stamp "collect (four tasks) $((SECONDS - t0)) s"
+  # the four-task backbone: the four tasks' demos plus 3000 gripper-anywhere scenes per task,
+  # 2000 steps; its log has the held-out grounding error at step 0 (pooled over the tasks)
+  t0=$SECONDS
+  [ -f checkpoints/backbone-all.safetensors ] || { python3 -m experiments.pretrain_backbone \
+    --data data/{place,pick_place,stack,align}-relative --eval-data data/{place,pick_place,stack,align}-heldout \
+    --steps 2000 --seed 0 --threads 1 --out checkpoints/backbone-all.safetensors > runs/backbone-all.log 2>&1 \
+    && stamp "backbone-all $((SECONDS - t0)) s"; }
+}
+# one four-task policy per variant and seed (COMMON is the `place` runs' and does not apply)
+all() { COMMON="" success runs/all-$1-s$2 --variant $1 --seed $2 --tasks all --steps 3000 $BB; }
+# two queues of about equal cost (an EquiVLA step costs about 1.5-2 of the others')
+tasks_a() { all equivla 0; all equivla 1; }
+tasks_b() { all baseline 0; all equiactor 0; all baseline 1; all equiactor 1; }
+tasks_analyses() {
+  # the focus diagnostic under table 1b (seed 1): the focus head's error and its shift under a
+  # swapped instruction, on each task's held-out demonstrations
+  local v t f
+  for v in baseline equiactor equivla; do
+    for t in place pick_place stack align; do
+      f="$R/focus-all-$v-s1-$t.json"
+      [ -s "$f" ] || [ ! -f "runs/all-$v-s1/policy/manifest.json" ] && continue
+      python3 -m experiments.diagnostics.diagnose_policy --run runs/all-$v-s1 --data data/$t-heldout \
+        --frames 256 --samples 2 > "$f.tmp" && mv "$f.tmp" "$f"
+    done
+  done
+}
+
+case "${QUEUE:-all}" in
+  a) place_setup; queue_a ;;
+  b) place_setup; queue_b ;;
+  abs) place_setup; abs_a & abs_b & wait ;;
+  abs-a) place_setup; abs_a ;;
+  abs-b) place_setup; abs_b ;;
+  tasks) tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
+  tasks-a) tasks_setup; tasks_a; tasks_analyses ;;
+  tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
+  all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
+       tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
+  *) echo "unknown QUEUE=$QUEUE (a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, or unset for all)" >&2; exit 2 ;;
+esac
+case "${QUEUE:-all}" in tasks*) ;; *) place_analyses ;; esac
+echo "done: results in $R"

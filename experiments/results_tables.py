@@ -1,0 +1,239 @@
+"""Print RESULTS.md's tables (markdown) from the JSON files ``experiments/reproduce.sh`` writes.
+
+    python3 -m experiments.results_tables [--dir docs/results] [--runs runs]
+
+Nothing here is typed in by hand: every cell comes from an ``eval.py ... --json`` output
+(success counts with Wilson 95% intervals, success per rotation angle, epsilon_eq), and the
+training wall time from the run's ``metrics.jsonl`` (or its copy in ``DIR/metrics/``).  Missing results print as "-".
+"""
+import argparse
+import json
+from pathlib import Path
+
+from sim.rollout import wilson
+
+VARIANTS = (("baseline", "GR00T-style baseline"), ("equiactor", "baseline + EquiActor"), ("equivla", "EquiVLA"))
+
+
+def load(d: Path, name):
+    f = d / name
+    return json.loads(f.read_text()) if f.exists() and f.stat().st_size else None
+
+
+def success_of(d, run, task=None):
+    """(successes, episodes) of run on all its tasks (or only on ``task``), or None."""
+    j = load(d, f"success-{run}.json")
+    if not j:
+        return None
+    r = next(iter(j["results"].values()))
+    if task is not None:
+        r = r["tasks"].get(task)
+        if r is None:
+            return None
+    return r["successes"], r["episodes"]
+
+
+def pooled(parts):
+    ok = [x for x in parts if x]
+    return (sum(x[0] for x in ok), sum(x[1] for x in ok)) if ok else None
+
+
+RUNS = Path("runs")
+ARCHIVE = Path("docs/results/metrics")
+
+
+def metrics_file(run):
+    """(path, finished) of a run's metrics log: ``RUNS/run/metrics.jsonl`` while the run is on
+    this machine (finished once its final ``policy/`` exists), else the copy
+    ``experiments/lib.sh`` archives in ``ARCHIVE/run.jsonl`` when a run finishes; (None, False) if neither."""
+    m = RUNS / run / "metrics.jsonl"
+    if m.exists():
+        return m, (RUNS / run / "policy" / "manifest.json").exists()
+    a = ARCHIVE / f"{run}.jsonl"
+    return (a, True) if a.exists() else (None, False)
+
+
+def metrics_rows(run):
+    """The rows of the run's metrics log (one dict per logged step), [] if absent."""
+    m, _ = metrics_file(run)
+    return [json.loads(x) for x in m.read_text().splitlines() if x.strip()] if m else []
+
+
+def train_time(run):
+    """Training-loop seconds from metrics.jsonl; a killed-and-resumed run restarts its clock,
+    so the segments are summed (marked with the number of segments).  A run without its final
+    ``policy/`` is still training (or was stopped): its time is marked unfinished."""
+    rows = metrics_rows(run)
+    if not rows:
+        return "-"
+    total, segments, last = 0.0, 1, 0.0
+    for r in rows:
+        if r["time"] < last:  # clock restarted: a resume
+            total, segments = total + last, segments + 1
+        last = r["time"]
+    total += last
+    done = metrics_file(run)[1]
+    return (f"{total:.0f} s" + (f" ({segments} segments, resumed)" if segments > 1 else "")
+            + ("" if done else f" (unfinished, step {rows[-1]['step']})"))
+
+
+def end_losses(run, last=10):
+    """"focus / flow (step N)": the auxiliary focus loss (keypoints -> xy of the named object
+    and its destination) and the flow-matching loss, averaged over the last ``last`` rows of the
+    run's metrics.jsonl; "-" if the run has no such log."""
+    rows = metrics_rows(run)
+    if not rows or "focus_loss" not in rows[-1]:
+        return "-"
+    tail = rows[-last:]
+    return (f"{sum(r['focus_loss'] for r in tail) / len(tail):.5f} / {sum(r['loss'] for r in tail) / len(tail):.4f}"
+            f" (step {rows[-1]['step']})")
+
+
+def focus_table(d, tasks, seed=1):
+    """Open-loop focus diagnostic of the four-task runs (``focus-all-V-sS-TASK.json``, printed by
+    ``python3 -m experiments.diagnostics.diagnose_policy --data data/TASK-heldout``): median error of the focus head's
+    object prediction on held-out frames, and the median distance it moves when each frame gets
+    another frame's instruction (cm)."""
+    rows = {v: {t: load(d, f"focus-all-{v}-s{seed}-{t}.json") for t in tasks} for v, _ in VARIANTS}
+    if not any(j for r in rows.values() for j in r.values()):
+        return
+    print(f"\nWhere the focus head puts the named object (four-task runs, seed {seed}; 256 held-out frames per "
+          "task; medians in cm: error with the true instruction / shift when the instruction is swapped "
+          "for another frame's):\n")
+    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " |\n|---|" + "---|" * len(tasks))
+    for v, name in VARIANTS:
+        cells = []
+        for t in tasks:
+            j = rows[v][t]
+            cells.append("-" if not j else f"{100 * j['focus_err_object_m']:.1f} / "
+                         + (f"{100 * j['focus_shift_swapped_object_m']:.1f}" if "focus_shift_swapped_object_m" in j
+                            else "(one instruction)"))
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+def cell(ks):
+    if ks is None:
+        return "-"
+    k, n = ks
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} = {100 * k / n:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def angle_table(d, kind, title, episodes=10, away=()):
+    """Success per angle of ``{kind}-narrow-{variant}.json``, with the mean and the total count
+    (``episodes`` per angle, as ``experiments/reproduce.sh`` runs them); with ``away`` given, also the
+    count over the angles not in ``away`` (the orientations away from the training range)."""
+    rows = {v: load(d, f"{kind}-narrow-{v}.json") for v, _ in VARIANTS}
+    angles = next((list(next(iter(r["success_rate"].values())).keys()) for r in rows.values() if r), None)
+    print(f"\n### {title}\n")
+    if not angles:
+        print("(not produced yet)")
+        return
+    far = [a for a in angles if float(a) not in away]
+    extra = [f"successes away from {', '.join(f'{x:g}' for x in away)} deg"] if away else []
+    print("| " + " | ".join(["method"] + [f"{a} deg" for a in angles] + ["mean", "successes"] + extra) + " |")
+    print("|---|" + "---|" * (len(angles) + 2 + len(extra)))
+    for v, name in VARIANTS:
+        r = rows[v]
+        if not r:
+            print(f"| {name} | " + " | ".join("-" for _ in angles) + " | - | - |" + " - |" * len(extra))
+            continue
+        sr = next(iter(r["success_rate"].values()))
+        k = {a: round(sr[a] * episodes) for a in angles}
+        far_cell = [f" {sum(k[a] for a in far)}/{episodes * len(far)} |"] if away else []
+        print(f"| {name} | " + " | ".join(f"{100 * sr[a]:.0f}%" for a in angles)
+              + f" | {100 * sum(sr.values()) / len(angles):.1f}% | {sum(k.values())}/{episodes * len(angles)} |"
+              + "".join(far_cell))
+
+
+def main():
+    ap = argparse.ArgumentParser(prog="python3 -m experiments.results_tables",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dir", default="docs/results")
+    ap.add_argument("--runs", default="runs", help="where the runs' metrics.jsonl live (runs/v1 for the first configuration)")
+    a = ap.parse_args()
+    global RUNS, ARCHIVE
+    d, RUNS = Path(a.dir), Path(a.runs)
+    ARCHIVE = d / "metrics"
+
+    print("### 1. Success on `place` (50 evaluation episodes per seed; Wilson 95% CI)\n")
+    print("| method | seed 0 | seed 1 | pooled | training loop wall time (s0, s1) |\n|---|---|---|---|---|")
+    for v, name in VARIANTS:
+        s = [success_of(d, f"place-{v}-s{i}") for i in (0, 1)]
+        print(f"| {name} | {cell(s[0])} | {cell(s[1])} | {cell(pooled(s))} | "
+              f"{train_time(f'place-{v}-s0')}, {train_time(f'place-{v}-s1')} |")
+
+    tasks = ("place", "pick_place", "stack", "align")
+    seeds = [i for i in (0, 1) if any(load(d, f"success-all-{v}-s{i}.json") for v, _ in VARIANTS)]
+    which = "the two seeds pooled" if len(seeds) == 2 else (f"seed {seeds[0]} only" if seeds else "no seed evaluated yet")
+    print("\n### 1b. Every task: one four-task policy per variant and seed "
+          f"(50 episodes per task and seed, {which}; Wilson 95% CI)\n")
+    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | all tasks, s0 | all tasks, s1 "
+          "| training loop wall time (s0, s1) |")
+    print("|---|" + "---|" * (len(tasks) + 4))
+    for v, name in VARIANTS:
+        runs = [f"all-{v}-s{i}" for i in (0, 1)]
+        cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
+        print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
+              + " | ".join(cell(success_of(d, r)) for r in runs) + f" | {train_time(runs[0])}, {train_time(runs[1])} |")
+
+    print("\nFocus loss / flow loss at the end of training (means of the last 10 logged values, "
+          "`metrics.jsonl`):\n")
+    print("| method | `place` s0 | `place` s1 | four tasks s0 | four tasks s1 |\n|---|---|---|---|---|")
+    for v, name in VARIANTS:
+        print(f"| {name} | {end_losses(f'place-{v}-s0')} | {end_losses(f'place-{v}-s1')} | "
+              f"{end_losses(f'all-{v}-s0')} | {end_losses(f'all-{v}-s1')} |")
+    focus_table(d, tasks)
+
+    print("\n### 1c. Absolute control on `place` (seed 0, 50 episodes)\n")
+    has_abs = any(load(d, f"success-place-abs-{v}-s0.json") for v, _ in VARIANTS)
+    print("| method | relative (seed 0, from table 1) | absolute | training loop wall time (absolute) |\n|---|---|---|---|"
+          if has_abs else "(not produced yet)")
+    for v, name in VARIANTS if has_abs else ():
+        print(f"| {name} | {cell(success_of(d, f'place-{v}-s0'))} | {cell(success_of(d, f'place-abs-{v}-s0'))} | "
+              f"{train_time(f'place-abs-{v}-s0')} |")
+
+    old = d / "v3-garbled"
+    print("\n### 1d. Language ablation on `place` (50 episodes each)\n")
+    print("| method | s1, correct instruction | s1, `--instruction ''` | s1, correct instruction, the demonstrations' "
+          "scenes (seeds 0-49) | bug era (old backbone; read an empty instruction): s0, s1 |\n|---|---|---|---|---|")
+    for v, name in VARIANTS:
+        bug = [success_of(old, f"place-{v}-s{i}") for i in (0, 1)]
+        print(f"| {name} | {cell(success_of(d, f'place-{v}-s1'))} | {cell(success_of(d, f'place-{v}-s1-noinstr'))} | "
+              f"{cell(success_of(d, f'place-{v}-s1-demoscenes'))} | {cell(bug[0])}, {cell(bug[1])} |")
+
+    angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
+                "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
+    print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
+    j = load(d, "equivariance-place.json")
+    if j:
+        print("| method | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) | x baseline |\n|---|---|---|---|")
+        res = j["results"]
+        base = next((r["mean"] for r in res.values() if r["variant"] == "baseline"), None)
+        for run, r in res.items():
+            ratio = f"{base / r['mean']:.1f}x smaller" if base and r["variant"] != "baseline" and r["mean"] > 0 else "1"
+            print(f"| {r['variant']} (`{Path(run).name}`) | {r['mean']:.3f} +- {r['std']:.3f} | "
+                  + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + f" | {ratio} |")
+    else:
+        print("(not produced yet)")
+
+    print("\n### 4. Sample efficiency (fraction of the 100 demonstrations; 50 episodes)\n")
+    print("| method | 10% | 40% | 100% (seed 0) | training loop wall time (10%, 40%) |\n|---|---|---|---|---|")
+    for v, name in VARIANTS:
+        cells = [cell(success_of(d, f"place-{v}-f{f}")) for f in ("0.1", "0.4")] + [cell(success_of(d, f"place-{v}-s0"))]
+        if cells[0] == cells[1] == "-":
+            continue  # this variant has no sample-efficiency runs
+        times = ", ".join(train_time(f"place-{v}-f{f}") for f in ("0.1", "0.4"))
+        print(f"| {name} | " + " | ".join(cells) + f" | {times} |")
+
+    print("\n### 5. Group order (EquiVLA; 50 episodes; training loop wall time)\n")
+    print("| C_u | success | training loop |\n|---|---|---|")
+    for u, run in ((4, "place-equivla-c4"), (8, "place-equivla-s0"), (16, "place-equivla-c16"),
+                   ("8, rerun with the C_16 run's backbone", "place-equivla-s0-rerun")):
+        print(f"| C_{u} | {cell(success_of(d, run))} | {train_time(run)} |")
+
+    angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
+
+
+if __name__ == "__main__":
+    main()
