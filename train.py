@@ -1,4 +1,5 @@
-"""Train an EquiVLA-family policy on the tabletop demonstrations.  One readable file.
+"""Train an EquiVLA-family policy on the tabletop demonstrations.  One readable file (a little
+over 500 lines by design: the whole recipe, nanoGPT-like, in reading order).
 
     python train.py                                   # embedded default: EquiVLA, C_8, task "place"
     python train.py --variant baseline --steps 2000 --out runs/baseline
@@ -324,24 +325,6 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
 # ----------------------------------------------------------------------------- resume
 
 
-def keep_metrics_until(path: Path, step: int) -> None:
-    """Rewrite ``metrics.jsonl`` (atomically) without the lines logged after ``step``, so a
-    resumed run's log has each step once."""
-    import safeio
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines()
-    keep = []
-    for line in lines:
-        try:
-            if json.loads(line)["step"] <= step:
-                keep.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):
-            pass  # a line cut by a kill
-    if len(keep) != len(lines):
-        safeio.atomic_write_text(path, "".join(x + "\n" for x in keep))
-
-
 def resume_or_build(cfg: Config, dataset, digest: str, device):
     """``(policy, optimizer state or None, step)``: the latest checkpoint of ``cfg.out`` when
     there is one (its policy directory holds the frozen backbone, so a copied run directory
@@ -380,22 +363,6 @@ def resume_or_build(cfg: Config, dataset, digest: str, device):
 # ----------------------------------------------------------------------------- main
 
 
-def setup_distributed(cfg: Config) -> tuple[bool, int, int]:
-    """DDP when torchrun's environment is set (gloo on CPU, nccl on CUDA): ``(ddp, rank, world)``."""
-    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
-    if not ddp:
-        return False, 0, 1
-    dist.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
-    rank, world = dist.get_rank(), dist.get_world_size()
-    if cfg.device.startswith("cuda"):
-        cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-        torch.cuda.set_device(cfg.device)
-    torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
-    if cfg.batch_size % world:
-        raise SystemExit(f"--batch-size {cfg.batch_size} must be divisible by the number of processes {world}")
-    return True, rank, world
-
-
 def lr_at(cfg: Config, step: int) -> float:
     """Linear warmup for ``warmup`` steps, then cosine decay to 0 at ``steps``."""
     if step < cfg.warmup:
@@ -409,7 +376,7 @@ def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, dige
     non-finite one), a metrics line every ``log_every`` steps, a checkpoint every ``ckpt_every``."""
     from tqdm import tqdm
 
-    from models.training import NonFiniteError, check_finite_step, save_training_state
+    from models.training import NonFiniteError, check_finite_step, keep_metrics_until, save_training_state
     out, per_rank, trainable = Path(cfg.out), cfg.batch_size // world, [p for p in policy.parameters() if p.requires_grad]
     if is_main():  # a killed run logged steps past its last checkpoint: drop them, they are redone
         keep_metrics_until(out / "metrics.jsonl", start)
@@ -483,9 +450,11 @@ def main(argv=None):
     cfg = parse_args(argv)
     import safeio
     import sim
-    from models.training import StageLog
+    from models.training import StageLog, setup_distributed
 
-    ddp, rank, world = setup_distributed(cfg)
+    ddp, rank, world = setup_distributed(cfg.device, cfg.batch_size)
+    if ddp and cfg.device.startswith("cuda"):
+        cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     try:
         device = torch.device(cfg.device)
     except RuntimeError as e:

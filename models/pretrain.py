@@ -132,7 +132,7 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
         ground_loss: ``"heatmap"`` (default): cross-entropy between the per-point softmax over
             the top tokens and a Gaussian heatmap (sigma = half a patch) around the true point,
             plus the squared error of the soft-argmax, both in units of the image half-width
-            (``half_width`` metres at table height, default ``sim.scene.TOP_HALF_WIDTH``); or
+            (``half_width`` metres at table height: the argument, else ``frames["half_width"]``); or
             ``"mse"``: the squared error of the affine-mapped soft-argmax in units of the largest
             |focus_xy| (the objective before the option existed).  The heatmap's gradient does
             not vanish when the softmax is spread over the whole image, where the soft-argmax
@@ -163,8 +163,11 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
     instr = _frame_instructions(frames, N)
     if ground_loss not in ("heatmap", "mse"):
         raise ValueError(f"ground_loss must be 'heatmap' or 'mse', got {ground_loss!r}")
-    if half_width is None:
-        from sim.scene import TOP_HALF_WIDTH as half_width
+    if half_width is None:  # the camera's geometry comes with the frames (sim.collect.pretraining_frames)
+        half_width = frames.get("half_width")
+    if ground_loss == "heatmap" and not (isinstance(half_width, (int, float)) and half_width > 0):
+        raise ValueError("the heatmap grounding loss needs the top image's half-width in metres at table height: "
+                         "pass half_width= or frames['half_width'] (sim.scene.TOP_HALF_WIDTH for the sim's camera)")
     if backbone is None:
         backbone_kwargs.setdefault("image_size", top.shape[1])
         backbone = Backbone(**backbone_kwargs)

@@ -30,7 +30,8 @@ import safeio
 from .policy import Policy, from_pretrained, save_pretrained
 
 __all__ = ["NonFiniteError", "check_finite_step", "save_training_state", "load_training_state", "latest_checkpoint",
-           "CHECKPOINT_DIR", "policy_of_run", "StageLog"]
+           "CHECKPOINT_DIR", "policy_of_run", "StageLog",
+           "keep_metrics_until", "setup_distributed"]
 
 CHECKPOINT_DIR = "checkpoint"
 LATEST = "latest.json"
@@ -184,6 +185,43 @@ class StageLog:
             lines.append(f"{r['stage']:<12} {r['seconds']:>9.1f} {100 * r['seconds'] / max(total, 1e-9):>5.0f}%")
         lines.append(f"{'total':<12} {total:>9.1f}")
         return "\n".join(lines)
+
+
+def keep_metrics_until(path: Path, step: int) -> None:
+    """Rewrite ``metrics.jsonl`` (atomically) without the lines logged after ``step``, so a
+    resumed run's log has each step once."""
+    import json
+    path = Path(path)
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines()
+    keep = []
+    for line in lines:
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            pass  # a line cut by a kill
+    if len(keep) != len(lines):
+        safeio.atomic_write_text(path, "".join(x + "\n" for x in keep))
+
+
+def setup_distributed(device: str, batch_size: int) -> tuple[bool, int, int]:
+    """DDP when torchrun's environment is set (gloo on CPU, nccl on CUDA, one device per local
+    rank): ``(ddp, rank, world)``; the global batch must split evenly across the processes."""
+    import os
+
+    import torch.distributed as dist
+    if not ("RANK" in os.environ and "WORLD_SIZE" in os.environ):
+        return False, 0, 1
+    dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    if device.startswith("cuda"):
+        torch.cuda.set_device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+    torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
+    if batch_size % world:
+        raise SystemExit(f"--batch-size {batch_size} must be divisible by the number of processes {world}")
+    return True, rank, world
 
 
 def policy_of_run(run, device="cpu") -> Policy:

@@ -301,6 +301,8 @@ def pretraining_frames(dataset, scenes: int = 3000, seed: int = 0, seed_start: i
         instr += sf["instruction"]
     frames = {k: np.concatenate(v) for k, v in parts.items()}
     frames["instruction"] = instr
+    from .scene import TOP_HALF_WIDTH
+    frames["half_width"] = TOP_HALF_WIDTH  # the top camera's half-width at table height (metres)
     return frames
 
 

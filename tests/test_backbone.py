@@ -78,13 +78,13 @@ def test_pretrain_tiny_decreases_loss(tmp_path):
         c = ((focus[i, 0] / 0.3) * 10 + 16).astype(int)
         top[i, 32 - c[1] - 2: 32 - c[1] + 2, c[0] - 2:c[0] + 2] = 255
     frames = dict(top=top, wrist=top.copy(), focus_xy=focus, instruction=["put the red block on the blue pad"] * N)
-    bb = pretrain_backbone(frames, steps=30, batch=8, log_every=10, log=None, **BK)
+    bb = pretrain_backbone(frames, steps=30, batch=8, log_every=10, log=None, **BK, half_width=0.22)
     log = bb.pretrain_log
     assert len(log) == 3 and log[-1]["rec"] < log[0]["rec"]
     bb.save(tmp_path / "bb.safetensors")
     assert Backbone.load(tmp_path / "bb.safetensors").fingerprint() == bb.fingerprint()
     with pytest.raises(ValueError, match="focus_xy"):
-        pretrain_backbone(dict(frames, focus_xy=focus[:, :1]), steps=1, **BK)
+        pretrain_backbone(dict(frames, focus_xy=focus[:, :1]), steps=1, **BK, half_width=0.22)
 
 
 def test_pretrain_grounding_weights_points_away_from_the_gripper():
@@ -97,14 +97,14 @@ def test_pretrain_grounding_weights_points_away_from_the_gripper():
     state = np.zeros((N, 6), np.float32)
     base = dict(top=top, wrist=top.copy(), focus_xy=focus, instruction=["a"] * N)
     at_grip = dict(base, focus_xy=np.repeat(state[:, None, :2], 2, 1), state=state)
-    bb = pretrain_backbone(at_grip, steps=2, batch=4, log_every=1, log=None, **BK)
+    bb = pretrain_backbone(at_grip, steps=2, batch=4, log_every=1, log=None, **BK, half_width=0.22)
     assert all(r["ground"] == 0.0 for r in bb.pretrain_log)
     far = dict(base, state=np.full((N, 6), 5.0, np.float32))  # gripper far from every point: weight 1
-    a = pretrain_backbone(far, steps=2, batch=4, log_every=1, log=None, seed=3, **BK).pretrain_log
-    b = pretrain_backbone(base, steps=2, batch=4, log_every=1, log=None, seed=3, **BK).pretrain_log
+    a = pretrain_backbone(far, steps=2, batch=4, log_every=1, log=None, seed=3, **BK, half_width=0.22).pretrain_log
+    b = pretrain_backbone(base, steps=2, batch=4, log_every=1, log=None, seed=3, **BK, half_width=0.22).pretrain_log
     assert a[0]["ground"] == pytest.approx(b[0]["ground"], rel=1e-5)
     with pytest.raises(ValueError, match="state"):
-        pretrain_backbone(dict(base, state=state[:3]), steps=1, **BK)
+        pretrain_backbone(dict(base, state=state[:3]), steps=1, **BK, half_width=0.22)
 
 
 def _square_frames(N, seed=0, half_width=0.22, size=32):
@@ -123,14 +123,14 @@ def test_pretrain_heatmap_grounding_learns_and_reports_heldout_error():
     held-out mean distance per point (cm) to every log row, and it falls during training."""
     torch.manual_seed(0)
     train, held = _square_frames(96, seed=0), _square_frames(24, seed=1)
-    bb = pretrain_backbone(train, steps=120, batch=16, lr=3e-3, log_every=40, log=None, eval_frames=held, **BK)
+    bb = pretrain_backbone(train, steps=120, batch=16, lr=3e-3, log_every=40, log=None, eval_frames=held, **BK, half_width=0.22)
     log = bb.pretrain_log
     assert {"eval_mover_cm", "eval_dest_cm"} <= set(log[-1])
     assert all(np.isfinite(r["eval_mover_cm"]) for r in log)
     assert log[-1]["eval_mover_cm"] < 0.6 * log[0]["eval_mover_cm"]
     with pytest.raises(ValueError, match="ground_loss"):
-        pretrain_backbone(train, steps=1, ground_loss="l1", **BK)
-    mse = pretrain_backbone(train, steps=2, batch=4, log_every=1, log=None, ground_loss="mse", **BK).pretrain_log
+        pretrain_backbone(train, steps=1, ground_loss="l1", **BK, half_width=0.22)
+    mse = pretrain_backbone(train, steps=2, batch=4, log_every=1, log=None, ground_loss="mse", **BK, half_width=0.22).pretrain_log
     assert np.isfinite(mse[-1]["ground"])
 
 
@@ -141,7 +141,8 @@ def test_pretrain_cli_adds_scenes_and_logs_heldout_error(tmp_path, capsys):
     import json
 
     import sim
-    from experiments.pretrain_backbone import main
+    from scripts import load_script
+    main = load_script("experiments/pretrain_backbone.py").main
     from sim.collect import pretraining_frames as pretrain_frames
     from sim.data import DemoDataset
     d = tmp_path / "place"

@@ -16,7 +16,9 @@ import safeio
 
 ROOT = Path(__file__).resolve().parents[1]
 
-import train  # noqa: E402
+from scripts import load_script  # noqa: E402
+
+train = load_script("train.py")
 from models import Policy, build_policy  # noqa: E402
 from models.training import latest_checkpoint, load_training_state, save_training_state  # noqa: E402
 
@@ -299,7 +301,7 @@ def test_nonsense_settings_fail_at_once_naming_the_flag(tmp_path, capsys, flags,
 
 
 def test_eval_refuses_bad_input_before_work(tmp_path, capsys):
-    import eval as ev
+    ev = load_script("eval.py")
     with pytest.raises(SystemExit, match="not a training run directory"):
         ev.main(["success", "--run", str(tmp_path / "missing")])
     for flags, msg in ([["--episodes", "0"], "--episodes must be >= 1"], [["--workers", "-1"], "--workers must be >= 1"],
@@ -322,7 +324,7 @@ def test_every_help_works(cmd):
 def test_every_flag_has_a_help_text_and_shows_its_default():
     import argparse
 
-    import eval as ev
+    ev = load_script("eval.py")
     parsers = [ev.build_parser()]
     parsers += list(next(a for a in parsers[0]._actions if isinstance(a, argparse._SubParsersAction)).choices.values())
     for p in parsers:
@@ -339,7 +341,7 @@ def test_every_flag_has_a_help_text_and_shows_its_default():
 
 
 def test_a_copied_run_directory_evaluates_and_resumes_with_nothing_else(shared, tmp_path, capsys):
-    import eval as ev
+    ev = load_script("eval.py")
     out = shared["root"] / "portable"
     train.main(tiny(shared, out, steps=2))
     moved = tmp_path / "elsewhere" / "run"

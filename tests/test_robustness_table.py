@@ -9,7 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tools import robustness as R
+from scripts import load_script
+
+R = load_script("tools/robustness.py")
 
 REPO = Path(__file__).resolve().parent.parent
 _SPLIT = re.compile(r"(?<!\\)\|")

@@ -11,7 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-import train  # noqa: E402
+from scripts import load_script  # noqa: E402
+
+train = load_script("train.py")
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +117,7 @@ def test_torchrun_two_processes(shared):
 
 
 def test_eval_subcommands(shared, capsys):
-    import eval as ev
+    ev = load_script("eval.py")
     out = shared["root"] / "run-equivla"
     if not (out / "policy").exists():
         train.main(tiny_args(shared, out))
@@ -144,7 +146,7 @@ def test_rotation_eval_draws_scenes_from_the_training_distribution():
     import math
     import types
 
-    import eval as ev
+    ev = load_script("eval.py")
     from sim.env import NARROW_SECTOR_DEG, NARROW_YAW_DEG
     kw = ev.training_scene_kwargs(types.SimpleNamespace(run_config={"narrow": True}))
     assert kw["sector"] == [math.radians(x) for x in NARROW_SECTOR_DEG]
@@ -160,7 +162,7 @@ def test_dataset_from_other_scenes_is_refused(tmp_path):
     import pytest
 
     import sim
-    from train import Config, ensure_data
+    Config, ensure_data = train.Config, train.ensure_data
     sim.collect.collect("place", 1, tmp_path / "place-relative", workers=1, progress=False,
                         env_kwargs={"start_radius": 0.0})
     with pytest.raises(SystemExit, match="start_radius"):
