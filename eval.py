@@ -1,15 +1,18 @@
 """The paper's experiments, in miniature, as subcommands.
 
-    python eval.py success --run runs/default [--episodes 50] [--rotation 90] [--video DIR]
-    python eval.py rotation --run runs/a --run runs/b [--angles 0 45 90 ...]
-    python eval.py equivariance --run runs/a --run runs/b [--observations 64] [--plot out.png]
-    python eval.py orientation-shift --run runs/a [--episodes 20] [--plot out.png]
-    python eval.py latency [--orders 4 8 16] [--variants baseline equiactor equivla]
+    python3 eval.py success --run runs/default [--episodes 50] [--rotation 90] [--video DIR]
+    python3 eval.py rotation --run runs/a --run runs/b [--angles 0 45 90 ...]
+    python3 eval.py equivariance --run runs/a --run runs/b [--observations 64] [--plot out.png]
+    python3 eval.py orientation-shift --run runs/a [--episodes 20] [--plot out.png]
+    python3 eval.py latency [--orders 4 8 16] [--variants baseline equiactor equivla]
 
 Every subcommand prints a readable table, or one JSON object with ``--json``.
-Evaluation scenes use seeds from ``sim.EVAL_SEED_BASE`` (1,000,000) on, disjoint from the
-demonstration seeds (0 .. 999,999).  A run directory is what ``train.py --out`` wrote:
-``config.json`` + ``model.safetensors`` (or the latest ``ckpt/``).
+Evaluation is seeded (``sim.rollout``): episode i is scene seed ``sim.EVAL_SEED_BASE + i``
+(1,000,000 on, disjoint from the demonstration seeds 0 .. 999,999) and its flow noise comes
+from ``(--seed, scene seed, prediction index)``, so the same command prints the same counts.
+``--run`` is what ``train.py --out`` wrote (its ``policy/``, or the latest ``checkpoint/`` of a
+run stopped early) or a policy directory itself (``models.save_pretrained``); every file is
+verified before any episode runs.
 """
 from __future__ import annotations
 
