@@ -187,7 +187,6 @@ def cmd_equivariance(a):
     obs = None
     for run, pol in a.policies.items():
         if obs is None:
-            import sim
             obs = eval_observations(run_tasks(pol, a.tasks), a.observations, control=pol.config.control)
         r = epsilon_eq(pol, obs, seed=0)
         out[run] = {"variant": pol.variant, "group_order": pol.u, **r}
@@ -264,26 +263,15 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpF
     pass
 
 
-def _positive(name):
+def _int_at_least(lo: int):
+    """An argparse type: an integer >= ``lo`` (argparse prefixes the flag to the message)."""
     def f(text):
         try:
             v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {v}")
-        return v
-    return f
-
-
-def _nonneg(name):
-    def f(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {v}")
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
         return v
     return f
 
@@ -309,13 +297,13 @@ def build_parser() -> argparse.ArgumentParser:
         return p
 
     def rollout_flags(p, episodes):
-        p.add_argument("--episodes", type=_positive("--episodes"), default=episodes, help="episodes per task (and angle)")
-        p.add_argument("--workers", type=_positive("--workers"), default=2, help="parallel environments")
-        p.add_argument("--n-action-steps", type=_positive("--n-action-steps"), default=None,
+        p.add_argument("--episodes", type=_int_at_least(1), default=episodes, help="episodes per task (and angle)")
+        p.add_argument("--workers", type=_int_at_least(1), default=2, help="parallel environments")
+        p.add_argument("--n-action-steps", type=_int_at_least(1), default=None,
                        help="actions executed per chunk (default: the policy's own)")
-        p.add_argument("--seed", type=_nonneg("--seed"), default=0,
+        p.add_argument("--seed", type=_int_at_least(0), default=0,
                        help="seed of the policy's flow noise (per episode: rng(seed, scene seed, call))")
-        p.add_argument("--seed-base", type=_nonneg("--seed-base"), default=None,
+        p.add_argument("--seed-base", type=_int_at_least(0), default=None,
                        help="first scene seed (default sim.EVAL_SEED_BASE; 0 replays the demonstrations' scenes, "
                             "a diagnostic)")
         p.add_argument("--instruction", default=None,
@@ -335,15 +323,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--plot", default=None, help="write a success-vs-angle plot (PNG) here")
         p.set_defaults(fn=fn)
     p = common(sub.add_parser("equivariance", help=cmd_equivariance.__doc__.split("\n")[0], **fmt))
-    p.add_argument("--observations", type=_positive("--observations"), default=64, help="evaluation observations")
+    p.add_argument("--observations", type=_int_at_least(1), default=64, help="evaluation observations")
     p.add_argument("--plot", default=None, help="write the polar plot (PNG) here")
     p.set_defaults(fn=cmd_equivariance)
     p = common(sub.add_parser("latency", help=cmd_latency.__doc__.split("\n")[0], **fmt), runs=False)
-    p.add_argument("--orders", type=_positive("--orders"), nargs="*", default=[4, 8, 16], help="group orders")
+    p.add_argument("--orders", type=_int_at_least(1), nargs="*", default=[4, 8, 16], help="group orders")
     p.add_argument("--variants", nargs="*", default=["baseline", "equiactor", "equivla"],
                    choices=["baseline", "equiactor", "equivla"], help="variants to time")
-    p.add_argument("--rounds", type=_positive("--rounds"), default=20, help="timed rounds (interleaved)")
-    p.add_argument("--threads", type=_positive("--threads"), default=2, help="torch threads")
+    p.add_argument("--rounds", type=_int_at_least(1), default=20, help="timed rounds (interleaved)")
+    p.add_argument("--threads", type=_int_at_least(1), default=2, help="torch threads")
     p.set_defaults(fn=cmd_latency)
     return ap
 

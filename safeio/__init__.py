@@ -39,7 +39,7 @@ from typing import Callable
 
 __all__ = ["IntegrityError", "atomic_write", "atomic_write_text", "sha256_file", "sha256_bytes",
            "save_safetensors", "load_safetensors", "read_safetensors_metadata", "write_json", "read_json",
-           "write_manifest", "read_manifest", "DIGEST_KEY", "MANIFEST"]
+           "write_manifest", "read_manifest", "content_digest", "DIGEST_KEY", "MANIFEST"]
 
 DIGEST_KEY = "safeio.sha256"   # safetensors metadata key of the content digest
 MANIFEST = "manifest.json"
@@ -144,7 +144,10 @@ def _split(raw: bytes, path) -> tuple[dict, bytes]:
     return header, raw[8 + n:]
 
 
-def _digest(header: dict, data: bytes) -> str:
+def content_digest(header: dict, data: bytes) -> str:
+    """The digest :func:`save_safetensors` records under ``DIGEST_KEY``: sha256 of the canonical
+    header JSON without the digest entry, then the data section.  For writers of their own
+    safetensors bytes (e.g. ``sim.data``'s numpy shards) that must verify the same way."""
     h = dict(header)
     meta = dict(h.get("__metadata__") or {})
     meta.pop(DIGEST_KEY, None)
@@ -173,7 +176,7 @@ def save_safetensors(path, tensors: dict, metadata: dict | None = None) -> str:
         clean[k] = v.detach().contiguous().cpu()
     raw = save(clean, metadata=meta or None)
     header, data = _split(raw, path)
-    meta[DIGEST_KEY] = _digest(header, data)
+    meta[DIGEST_KEY] = content_digest(header, data)
     raw = save(clean, metadata=meta)
     atomic_write(path, raw)
     return sha256_bytes(raw)
@@ -190,7 +193,7 @@ def _read_verified(path) -> tuple[bytes, dict]:
     if want is None:
         raise IntegrityError(f"{path} has no content digest ({DIGEST_KEY}): it was not written by this "
                              f"project's safeio (or by an older version); rewrite it")
-    if _digest(header, data) != want:
+    if content_digest(header, data) != want:
         raise IntegrityError(f"checksum mismatch in {path}: the file is corrupted or truncated")
     return raw, {k: v for k, v in meta.items() if k != DIGEST_KEY}
 

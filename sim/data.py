@@ -125,21 +125,6 @@ def _parse_header(raw: bytes, path) -> tuple[dict, bytes]:
     return header, raw[8 + n:]
 
 
-def _content_digest(header: dict, data: bytes) -> str:
-    """The digest ``safeio.save_safetensors`` records: canonical header without the digest,
-    then the data section (so ``safeio.read_safetensors_metadata`` verifies our shards too)."""
-    h = dict(header)
-    meta = dict(h.get("__metadata__") or {})
-    meta.pop(DIGEST_KEY, None)
-    if meta:
-        h["__metadata__"] = meta
-    else:
-        h.pop("__metadata__", None)
-    d = hashlib.sha256(json.dumps(h, sort_keys=True, separators=(",", ":")).encode())
-    d.update(data)
-    return d.hexdigest()
-
-
 def write_shard(path, arrays: dict) -> str:
     """Atomically write ``arrays`` (str -> np.ndarray) as a safetensors file whose metadata
     carries a content digest; returns the sha256 of the whole file."""
@@ -148,7 +133,7 @@ def write_shard(path, arrays: dict) -> str:
     arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
     meta = {"format": FORMAT, "version": str(VERSION)}
     header, data = _parse_header(save(arrays, metadata=meta), path)
-    header["__metadata__"] = {**meta, DIGEST_KEY: _content_digest(header, data)}
+    header["__metadata__"] = {**meta, DIGEST_KEY: safeio.content_digest(header, data)}
     # safetensors writes the metadata in hash-map order (it differs from call to call); a
     # header with sorted keys makes a shard's bytes, hence its sha256, a function of its content
     hj = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
@@ -203,7 +188,7 @@ def read_shard(path, sha256: str | None = None, verify: bool = True) -> dict:
             if meta.get("version") != "1":
                 raise DatasetError(f"dataset shard {path} (version {meta.get('version')!r}) has no "
                                    f"content digest ({DIGEST_KEY}): corrupted")
-        elif _content_digest(header, data) != want:
+        elif safeio.content_digest(header, data) != want:
             raise DatasetError(f"checksum mismatch for dataset shard {path}: the file is corrupted "
                                f"or truncated")
     try:

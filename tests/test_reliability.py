@@ -304,8 +304,8 @@ def test_eval_refuses_bad_input_before_work(tmp_path, capsys):
     ev = load_script("eval.py")
     with pytest.raises(SystemExit, match="not a training run directory"):
         ev.main(["success", "--run", str(tmp_path / "missing")])
-    for flags, msg in ([["--episodes", "0"], "--episodes must be >= 1"], [["--workers", "-1"], "--workers must be >= 1"],
-                       [["--seed", "x"], "--seed must be an integer"], [["--rotation", "inf"], "finite"],
+    for flags, msg in ([["--episodes", "0"], "--episodes: must be >= 1"], [["--workers", "-1"], "--workers: must be >= 1"],
+                       [["--seed", "x"], "--seed: must be an integer"], [["--rotation", "inf"], "finite"],
                        [["--tasks", "fly"], "unknown task"]):
         with pytest.raises(SystemExit):
             ev.main(["success", "--run", str(tmp_path)] + flags)
