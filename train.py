@@ -283,7 +283,8 @@ def feature_cache(cfg: Config, policy, dataset, digest: str) -> dict[str, torch.
     h.update(policy.backbone.fingerprint().encode())
     h.update(digest.encode())
     kind = "fa" if cfg.policy.variant == "equivla" else "plain"
-    h.update(f"{kind}:{cfg.policy.group_order if kind == 'fa' else 0}:{cfg.data_fraction}:{policy.config.mask_top}".encode())
+    h.update(f"{kind}:{cfg.policy.group_order if kind == 'fa' else 0}:{cfg.data_fraction}:{policy.config.mask_top}"
+             f"{':' + policy.config.reassignment if kind == 'fa' else ''}".encode())
     path = Path(cfg.cache_dir) / f"features-{h.hexdigest()[:20]}.safetensors"
     if is_main() and not path.exists():
         from tqdm import tqdm

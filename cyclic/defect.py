@@ -1,11 +1,19 @@
 """Command line: the representation defect of tau~ (Table tab:defect_values).
 
 ``python -m cyclic.defect --grid 14 16 24 32 --order 8`` prints one table row per grid;
+``--scheme`` picks the tie-breaking of tau~ (:data:`cyclic.grid.SCHEMES`): ``paper`` (the
+default here: the paper's independent argmin, which reproduces its table), ``consistent``
+(ties broken once per quarter-turn orbit and carried by the exact quarter turns, the
+library's default) or ``all`` (both tables, one after the other, each followed by its
+per-element table).  ``--per-element`` adds, for every grid, a row per group element g
+(:meth:`cyclic.grid.DefectReport.per_element`).
 ``--json`` prints one JSON object per grid and line with the keys ``grid, order, tokens,
 delta_max, max_mismatch, mismatch_fraction, defect_fro, nonzero_pairs`` (delta_max and
 defect_fro rounded to 4 decimals, mismatch_fraction = max m / N in [0, 1] to 6 decimals,
-nonzero_pairs as "k/u^2").  Computed by :func:`cyclic.grid.defect` (Def. defect,
-Def. displacement, Prop. exact_cases (d)).  Defaults: the paper's grids, C_8.
+nonzero_pairs as "k/u^2"), followed by ``scheme`` unless the scheme is ``paper`` and by
+``per_element`` (a list of per-element dicts) with ``--per-element`` or ``--scheme all``.
+Computed by :func:`cyclic.grid.representation_defect` (Def. defect, Def. displacement,
+Prop. exact_cases (d)).  Defaults: the paper's grids, C_8, the paper's scheme.
 
 >>> rc = main(["--grid", "16", "--order", "8", "--json"])
 {"grid": 16, "order": 8, "tokens": 256, "delta_max": 3.1466, "max_mismatch": 80, "mismatch_fraction": 0.3125, "defect_fro": 12.6491, "nonzero_pairs": "34/64"}
@@ -13,6 +21,20 @@ Def. displacement, Prop. exact_cases (d)).  Defaults: the paper's grids, C_8.
 C_4 representation defect of nearest-neighbour token reassignment (unit spacing)
    n      N  delta_max  max m      m/N  ||D||_F  nonzero pairs
    4     16     0.0000      0    0.00%   0.0000           0/16
+>>> rc = main(["--grid", "8", "--scheme", "consistent", "--per-element"])
+C_8 representation defect of nearest-neighbour token reassignment (unit spacing, consistent ties)
+   n      N  delta_max  max m      m/N  ||D||_F  nonzero pairs
+   8     64     1.5335     24   37.50%   6.9282          16/64
+per element g, n = 8, consistent ties (m(g, h) = #{i : tau~(g) tau~(h) i != tau~(g+h) i})
+   g     deg  delta_max  max_h m(g,h)  max_h m(h,g)  mean_h ||D(h,g)||_F  max_k m vs C_4
+   0     0.0     0.0000             0             0               0.0000               0
+   1    45.0     1.5335            24            24               3.4641               0
+   2    90.0     0.0000             0             0               0.0000               0
+   3   135.0     1.5335            24            24               3.4641               0
+   4   180.0     0.0000             0             0               0.0000               0
+   5   225.0     1.5335            24            24               3.4641               0
+   6   270.0     0.0000             0             0               0.0000               0
+   7   315.0     1.5335            24            24               3.4641               0
 """
 from __future__ import annotations
 
@@ -20,7 +42,7 @@ import argparse
 import json
 import sys
 
-from .grid import representation_defect
+from .grid import SCHEMES, exact_subgroup, representation_defect
 
 __all__ = ["main", "format_table"]
 
@@ -40,13 +62,27 @@ def _positive_int(what: str):
     return parse
 
 
-def format_table(rows: list[dict], order: int) -> str:
-    """Readable table of :meth:`cyclic.grid.DefectReport.as_dict` rows (Table tab:defect_values)."""
-    lines = [f"C_{order} representation defect of nearest-neighbour token reassignment (unit spacing)",
+def format_table(rows: list[dict], order: int, scheme: str | None = None) -> str:
+    """Readable table of :meth:`cyclic.grid.DefectReport.as_dict` rows (Table tab:defect_values).
+    ``scheme`` (None: not named, the paper's output) is named in the title."""
+    what = "" if scheme is None else f", {scheme} ties"
+    lines = [f"C_{order} representation defect of nearest-neighbour token reassignment (unit spacing{what})",
              f"{'n':>4} {'N':>6} {'delta_max':>10} {'max m':>6} {'m/N':>8} {'||D||_F':>8} {'nonzero pairs':>14}"]
     for r in rows:
         lines.append(f"{r['grid']:>4} {r['tokens']:>6} {r['delta_max']:>10.4f} {r['max_mismatch']:>6} "
                      f"{100 * r['mismatch_fraction']:>7.2f}% {r['defect_fro']:>8.4f} {r['nonzero_pairs']:>14}")
+    return "\n".join(lines)
+
+
+def format_elements(rows: list[dict], grid: int, order: int, scheme: str) -> str:
+    """Readable table of :meth:`cyclic.grid.DefectReport.per_element` rows."""
+    c, _ = exact_subgroup(order)
+    lines = [f"per element g, n = {grid}, {scheme} ties (m(g, h) = #{{i : tau~(g) tau~(h) i != tau~(g+h) i}})",
+             f"{'g':>4} {'deg':>7} {'delta_max':>10} {'max_h m(g,h)':>13} {'max_h m(h,g)':>13} "
+             f"{'mean_h ||D(h,g)||_F':>20} {'max_k m vs C_' + str(c):>15}"]
+    for r in rows:
+        lines.append(f"{r['g']:>4} {r['degrees']:>7.1f} {r['delta_max']:>10.4f} {r['max_m_left']:>13} "
+                     f"{r['max_m_right']:>13} {r['mean_fro_right']:>20.4f} {r['exact_subgroup_m']:>15}")
     return "\n".join(lines)
 
 
@@ -60,14 +96,36 @@ def main(argv=None) -> int:
                     metavar="N", help="grid side(s) n (N = n*n tokens); default: 14 16 24 32")
     ap.add_argument("--order", "-u", type=_positive_int("group order"), default=8, metavar="U",
                     help="order u of the cyclic group C_u; default 8")
+    ap.add_argument("--scheme", "-s", choices=(*SCHEMES, "all"), default="paper",
+                    help="tie-breaking of tau~: paper (independent argmin, the paper's table), consistent "
+                         "(ties carried by the exact quarter turns) or all (both, each with its per-element "
+                         "table); default paper")
+    ap.add_argument("--per-element", action="store_true",
+                    help="also print the defect per group element g (for every grid)")
     ap.add_argument("--json", action="store_true", help="one JSON object per grid and line")
     args = ap.parse_args(argv)
-    rows = [representation_defect(n, args.order).as_dict() for n in args.grid]
-    if args.json:
-        for r in rows:
-            print(json.dumps({k: r[k] for k in _KEYS}))
-    else:
-        print(format_table(rows, args.order))
+    schemes = ("paper", "consistent") if args.scheme == "all" else (args.scheme,)
+    per_element = args.per_element or args.scheme == "all"
+    blocks = []
+    for scheme in schemes:
+        reports = [representation_defect(n, args.order, scheme) for n in args.grid]
+        if args.json:
+            for rep in reports:
+                r = rep.as_dict()
+                obj = {k: r[k] for k in _KEYS}
+                if args.scheme != "paper":
+                    obj["scheme"] = scheme
+                if per_element:
+                    obj["per_element"] = rep.per_element()
+                print(json.dumps(obj))
+            continue
+        text = [format_table([rep.as_dict() for rep in reports], args.order,
+                             None if args.scheme == "paper" else scheme)]
+        if per_element:
+            text += [format_elements(rep.per_element(), rep.grid, args.order, scheme) for rep in reports]
+        blocks.append("\n".join(text))
+    if blocks:
+        print("\n\n".join(blocks))
     return 0
 
 

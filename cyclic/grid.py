@@ -19,6 +19,28 @@ Conventions (used by every function here and by :mod:`cyclic.image`):
   Averaging" / Notation tau~).  For u | 4 it is an exact permutation and a
   homomorphism, tau(g) o tau(h) = tau(g + h) (Prop. exact_cases (a)).
 
+Schemes (``scheme=`` of every function here; :data:`SCHEMES`, default :data:`DEFAULT_SCHEME`
+= ``"consistent"``).  Where R_h p_i is equally near two grid points (a tie: the 45-degree
+rotations of a square grid put the diagonal patch centres exactly on a Voronoi edge) the
+argmin has to pick one, and the two schemes pick differently:
+
+* ``"paper"``: an independent argmin per group element h (the convention below).  Its tie
+  winners are not rotation-consistent: for C_8, ``tau~(h + 2) != tau~(h) o tau(2)`` on a few
+  tokens, so frame averaging is inexact even on the quarter turns.  Reproduces Table
+  tab:defect_values (``python3 -m cyclic.defect --scheme paper``, the CLI's default).
+* ``"consistent"``: the grid carries the subgroup K = C_u cap C_4 = {0, s, .., (c-1) s}
+  exactly (``c, s = exact_subgroup(u)``).  For each coset representative h0 in [0, s) the
+  argmin is taken only at the lowest-index token of every K-orbit of tokens and carried to
+  the rest of the orbit by the exact quarter-turn permutations,
+  ``tau~(h0)(tau(k) r) = tau(k) tau~(h0)(r)``; the other elements follow by
+  ``tau~(h0 + j s) = tau~(h0) o tau(j s)``.  Then for every h and every k in K
+  ``tau~(h + k) = tau~(h) o tau(k) = tau(k) o tau~(h)`` (the defect vanishes on every pair
+  with an element of K, so frame averaging is exact on the quarter turns), every row is
+  still a nearest-neighbour map (R_k is an isometry of the grid: same displacements), the
+  rows on K are the exact permutations and, for u | 4 or u odd, the table equals the
+  paper's bit for bit.  Only K-orbits are needed: no token but the centre of an odd grid is
+  fixed by a quarter turn (and the centre has no tie), so the carried choice is well defined.
+
 Numerical convention that reproduces Table tab:defect_values exactly: R_h p is computed
 elementwise in float64 as ``(c*x - s*y, s*x + c*y)`` with ``c, s = cos, sin(2*pi*h/u)``
 (exact 0/+-1 for multiples of 90 degrees, which only makes their delta exactly 0),
@@ -34,9 +56,15 @@ tensor([2, 0, 3, 1])
 >>> x = torch.arange(4.).reshape(4, 1)   # tokens 0..3 of a 2 x 2 grid, D = 1
 >>> rotate_tokens(x, 2, 4, 1).flatten()  # = patch order of torch.rot90 of the image
 tensor([1., 3., 0., 2.])
->>> r = representation_defect(14, 8)
+>>> r = representation_defect(14, 8, scheme="paper")
 >>> r.tokens, round(r.delta_max, 2), r.max_mismatch, round(r.defect_fro, 2), r.nonzero_pairs
 (196, 2.74, 68, 11.66, 38)
+>>> tau = token_reassignment(8, 8)                     # consistent: quarter turns carry the ties
+>>> all(torch.equal(tau[(h + 2) % 8], tau[h][tau[2]]) for h in range(8))
+True
+>>> tau = token_reassignment(8, 8, scheme="paper")
+>>> [int((tau[(h + 2) % 8] != tau[h][tau[2]]).sum()) for h in range(8)]
+[0, 0, 0, 2, 0, 0, 0, 2]
 """
 from __future__ import annotations
 
@@ -51,8 +79,13 @@ from .group import check_element, check_order
 __all__ = [
     "check_grid", "grid_from_tokens", "patch_centers", "token_reassignment", "displacement",
     "max_displacement", "DefectReport", "representation_defect", "rotate_tokens", "align_tokens",
-    "align_all_tokens",
+    "align_all_tokens", "SCHEMES", "DEFAULT_SCHEME", "check_scheme", "exact_subgroup",
 ]
+
+#: tie-breaking schemes of the token reassignment (module docstring, "Schemes")
+SCHEMES = ("consistent", "paper")
+#: the scheme every function here uses unless told otherwise
+DEFAULT_SCHEME = "consistent"
 
 
 # ----------------------------------------------------------------------------- validation
@@ -139,15 +172,100 @@ def patch_centers(n) -> torch.Tensor:
 
 @functools.lru_cache(maxsize=None)
 def _centers(n: int) -> torch.Tensor:
+    # cached tensors are built outside inference mode (and on the CPU, whatever the
+    # default device): an inference tensor in a cache would make every later autograd
+    # use of it fail ("Inference tensors cannot be saved for backward")
+    with torch.inference_mode(False), torch.device("cpu"):
+        return _centers_impl(n)
+
+
+def _centers_impl(n: int) -> torch.Tensor:
     r = torch.arange(n, dtype=torch.float64)
     row, col = torch.meshgrid(r, r, indexing="ij")
     c = (n - 1) / 2.0
     return torch.stack([col - c, c - row], dim=-1).reshape(n * n, 2)
 
 
+def check_scheme(scheme) -> str:
+    """Validate a tie-breaking scheme name (one of :data:`SCHEMES`); returns it.
+
+    >>> check_scheme("paper")
+    'paper'
+    >>> check_scheme("index")
+    Traceback (most recent call last):
+    ...
+    ValueError: reassignment scheme must be one of ('consistent', 'paper'), got 'index'
+    """
+    if not isinstance(scheme, str) or scheme not in SCHEMES:
+        raise ValueError(f"reassignment scheme must be one of {SCHEMES}, got {scheme!r}")
+    return scheme
+
+
+def exact_subgroup(u) -> tuple[int, int]:
+    """``(c, s)``: the subgroup of C_u that the square grid carries exactly is
+    C_u cap C_4 = {0, s, 2s, ..., (c-1)s} with ``c = gcd(u, 4)`` and ``s = u // c``
+    (multiples of 90 degrees; element ``j*s`` is ``j*4//c`` quarter turns).
+
+    >>> exact_subgroup(8), exact_subgroup(6), exact_subgroup(4), exact_subgroup(3)
+    ((4, 2), (2, 3), (4, 1), (1, 3))
+    """
+    u = check_order(u)
+    c = math.gcd(u, 4)
+    return c, u // c
+
+
 @functools.lru_cache(maxsize=64)
-def _tables(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cached (tau~ (u, N) int64, delta (u, N) float64).  Internal: never mutate."""
+def _tables(n: int, u: int, scheme: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached (tau~ (u, N) int64, delta (u, N) float64) on the CPU.  Internal: never mutate."""
+    with torch.inference_mode(False), torch.device("cpu"):  # see _centers
+        if scheme == "paper":
+            return _tables_impl(n, u)
+        return _consistent_impl(n, u)
+
+
+def _consistent_impl(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The "consistent" scheme (module docstring): ties broken once per orbit of the exact
+    subgroup K = C_u cap C_4 and carried by its exact permutations, then extended from the
+    coset representatives h0 in [0, s) by ``tau~(h0 + j*s) = tau~(h0) o tau(j*s)``."""
+    tau_p, _ = _tables(n, u, "paper")
+    c, s = exact_subgroup(u)
+    N = n * n
+    P = tau_p[torch.arange(c) * s]                      # (c, N): exact permutations tau(j*s)
+    orbit = P                                            # orbit[j, i] = tau(j*s)(i)
+    rep = orbit.min(dim=0).values                        # representative: lowest index in the orbit
+    jstar = orbit.argmin(dim=0)                          # tau(jstar*s)(i) = rep(i)
+    back = (-jstar) % c                                  # tau(back*s)(rep(i)) = i
+    tau = torch.empty(u, N, dtype=torch.long)
+    for h0 in range(s):
+        t0 = P[back, tau_p[h0][rep]]                     # tau(back*s)(tau_paper(h0)(rep(i)))
+        for j in range(c):
+            tau[h0 + j * s] = t0[P[j]]                   # tau~(h0 + j*s) = tau~(h0) o tau(j*s)
+    # both-sided consistency holds by construction (only the centre of an odd grid is fixed by
+    # a rotation in K, and it has no tie); checked once per cached table
+    for j in range(1, c):
+        if not torch.equal(tau[:, P[j]], P[j][tau]):
+            raise RuntimeError(f"internal error: consistent reassignment for n={n}, u={u} does not "
+                               f"commute with the exact rotation {j * s}")
+    # delta_h(i) = || p_{tau~(h)(i)} - R_h p_i || with the formula of _tables_impl
+    p = _centers(n)
+    x, y = p[:, 0], p[:, 1]
+    delta = torch.empty(u, N, dtype=torch.float64)
+    for h in range(u):
+        cs, sn = _cos_sin(h, u)
+        qx, qy = cs * x - sn * y, sn * x + cs * y
+        dx, dy = qx - x[tau[h]], qy - y[tau[h]]
+        delta[h] = torch.sqrt(dx * dx + dy * dy)
+    return tau, delta
+
+
+def _cos_sin(h: int, u: int) -> tuple[float, float]:
+    if (4 * h) % u == 0:        # multiples of 90 deg: exact cos/sin, so delta == 0 exactly
+        return ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[(4 * h) // u]
+    th = 2.0 * math.pi * h / u
+    return math.cos(th), math.sin(th)
+
+
+def _tables_impl(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
     p = _centers(n)
     N = n * n
     x, y = p[:, 0], p[:, 1]
@@ -156,11 +274,7 @@ def _tables(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
     # chunk the (rows x N) distance matrix to bound memory on large grids
     chunk = max(1, (1 << 22) // N)
     for h in range(u):  # loop over group elements (not tokens)
-        if (4 * h) % u == 0:        # multiples of 90 deg: exact cos/sin, so delta == 0 exactly
-            c, s = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[(4 * h) // u]
-        else:
-            th = 2.0 * math.pi * h / u
-            c, s = math.cos(th), math.sin(th)
+        c, s = _cos_sin(h, u)       # exact 0/+-1 for multiples of 90 deg
         qx = c * x - s * y          # R_h p_i, elementwise (see module docstring)
         qy = s * x + c * y
         for a in range(0, N, chunk):
@@ -173,41 +287,45 @@ def _tables(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
     return tau, delta
 
 
-def token_reassignment(n, u) -> torch.Tensor:
+def token_reassignment(n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Nearest-neighbour token reassignment tau~, shape ``(u, N)`` int64.
 
     ``tau[h, i] = tau~(h)(i) = argmin_j || p_j - R_h p_i ||`` ("Token-level Frame
     Averaging", Notation tau~): the grid position token i lands on when the image is
     rotated by h.  For u | 4 every row is an exact permutation and
     ``tau[(g+h) % u] == tau[g][tau[h]]`` (Prop. exact_cases (a)); for other u rows
-    need not be permutations.  Cached per (n, u); a fresh copy is returned.
+    need not be permutations.  ``scheme`` breaks ties (module docstring): with
+    ``"consistent"`` (default) ``tau[(h+k) % u] == tau[h][tau[k]] == tau[k][tau[h]]`` for
+    every h and every k in the exact subgroup (multiples of 90 degrees); ``"paper"`` is the
+    paper's independent argmin.  Cached per (n, u, scheme); a fresh copy is returned.
 
     >>> token_reassignment(3, 4)[1].reshape(3, 3)   # where each token goes under +90 deg
     tensor([[6, 3, 0],
             [7, 4, 1],
             [8, 5, 2]])
     """
-    return _tables(check_grid(n), check_order(u))[0].clone()
+    return _tables(check_grid(n), check_order(u), check_scheme(scheme))[0].clone()
 
 
-def displacement(n, u) -> torch.Tensor:
+def displacement(n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Spatial displacement delta, shape ``(u, N)`` float64 (Def. displacement).
 
     ``delta[h, i] = || p_{tau~(h)(i)} - R_h p_i ||_2``; zero for u | 4 (Prop. exact_cases (a)).
+    Both schemes give the same values up to float round-off (a tie is a tie).
 
     >>> float(displacement(4, 4).max())
     0.0
     """
-    return _tables(check_grid(n), check_order(u))[1].clone()
+    return _tables(check_grid(n), check_order(u), check_scheme(scheme))[1].clone()
 
 
-def max_displacement(n, u) -> float:
+def max_displacement(n, u, scheme: str = DEFAULT_SCHEME) -> float:
     """delta_max = max over h, i of delta_h(i) (Def. displacement; Table tab:defect_values).
 
     >>> round(max_displacement(16, 8), 2)
     3.15
     """
-    return float(_tables(check_grid(n), check_order(u))[1].max())
+    return float(_tables(check_grid(n), check_order(u), check_scheme(scheme))[1].max())
 
 
 # ----------------------------------------------------------------------------- defect
@@ -225,6 +343,8 @@ class DefectReport:
         max_mismatch: max m.  mismatch_fraction: max m / N.  defect_fro: sqrt(2 max m).
         nonzero_pairs: number of pairs (g, h) with m > 0.  total_pairs: u*u.
         worst_pair: the first (g, h) (row-major) attaining max m.
+        scheme: the tie-breaking scheme of tau~ ("paper" or "consistent").
+        delta_per_element: ``(u,)`` float64, ``max_i delta_g(i)`` for every g.
     """
 
     grid: int
@@ -239,11 +359,13 @@ class DefectReport:
     nonzero_pairs: int
     total_pairs: int
     worst_pair: tuple
+    scheme: str = "paper"
+    delta_per_element: torch.Tensor = field(default=None, repr=False)
 
     def as_dict(self, digits: int = 4) -> dict:
         """The summary row of Table tab:defect_values as a JSON-ready dict (the CLI's keys).
 
-        >>> representation_defect(16, 8).as_dict()["nonzero_pairs"]
+        >>> representation_defect(16, 8, "paper").as_dict()["nonzero_pairs"]
         '34/64'
         """
         return {
@@ -257,24 +379,57 @@ class DefectReport:
             "nonzero_pairs": f"{self.nonzero_pairs}/{self.total_pairs}",
         }
 
+    def per_element(self, digits: int = 4) -> list[dict]:
+        """Per group element g: the defect that matters when the input is rotated by g.
 
-def representation_defect(n, u) -> DefectReport:
+        Keys: ``g``, ``degrees``, ``delta_max`` (max_i delta_g(i)), ``max_m_left`` (max_h
+        m(g, h)), ``max_m_right`` (max_h m(h, g)), ``mean_fro_right`` ((1/u) sum_h ||D(h, g)||_F)
+        and ``exact_subgroup_m`` (max over k in C_u cap C_4 of m(g, k) + m(k, g): zero for
+        every g exactly when tau~ commutes with the grid's exact quarter turns, which the
+        "consistent" scheme guarantees).  Frame averaging's residual at g is governed by the
+        column m(., g): ``tau~(h + g) = tau~(h) o tau~(g)`` for every h makes it exact at g.
+
+        >>> [r["max_m_right"] for r in representation_defect(8, 8, "consistent").per_element()]
+        [0, 24, 0, 24, 0, 24, 0, 24]
+        >>> [r["max_m_right"] for r in representation_defect(8, 8, "paper").per_element()]
+        [0, 23, 2, 23, 2, 24, 2, 24]
+        """
+        u = self.order
+        c, s = exact_subgroup(u)
+        K = [j * s for j in range(c)]
+        m = self.mismatch
+        rows = []
+        for g in range(u):
+            rows.append({
+                "g": g, "degrees": round(360.0 * g / u, 6),
+                "delta_max": round(float(self.delta_per_element[g]), digits),
+                "max_m_left": int(m[g].max()), "max_m_right": int(m[:, g].max()),
+                "mean_fro_right": round(float(self.fro[:, g].mean()), digits),
+                "exact_subgroup_m": max(int(m[g, k]) + int(m[k, g]) for k in K),
+            })
+        return rows
+
+
+def representation_defect(n, u, scheme: str = DEFAULT_SCHEME) -> DefectReport:
     """Defect of nearest-neighbour reassignment for all ordered pairs (g, h) in C_u.
 
     Implements Def. defect via Prop. exact_cases (d): ``m(g, h) = #{i : [tau~(g) o
     tau~(h)](i) != tau~(gh)(i)}`` and ``||D(g, h)||_F = sqrt(2 m)``; reproduces Table
-    tab:defect_values for C_8 on n = 14, 16, 24, 32 (see module docstring for the
-    floating-point convention).  Zero for u | 4 (Prop. exact_cases (a)); for C_8 zero on
+    tab:defect_values for C_8 on n = 14, 16, 24, 32 with ``scheme="paper"`` (see module
+    docstring for the floating-point convention and the schemes).  Zero for u | 4 (Prop. exact_cases (a)); for C_8 zero on
     C_4 x C_4 (Prop. exact_cases (c)).
 
-    >>> r = representation_defect(32, 8)
+    >>> r = representation_defect(32, 8, "paper")
     >>> r.max_mismatch, round(r.mismatch_fraction, 3), f"{r.nonzero_pairs}/{r.total_pairs}"
     (328, 0.32, '38/64')
     >>> representation_defect(5, 4).max_mismatch
     0
+    >>> r = representation_defect(32, 8, "consistent")   # ties carried by the quarter turns
+    >>> r.max_mismatch, f"{r.nonzero_pairs}/{r.total_pairs}"  # only 45-degree x 45-degree pairs
+    (328, '16/64')
     """
-    n, u = check_grid(n), check_order(u)
-    tau, delta = _tables(n, u)
+    n, u, scheme = check_grid(n), check_order(u), check_scheme(scheme)
+    tau, delta = _tables(n, u, scheme)
     N = n * n
     comp = tau[:, tau]                                    # (g, h, i) -> tau[g, tau[h, i]]
     e = torch.arange(u)
@@ -287,16 +442,18 @@ def representation_defect(n, u) -> DefectReport:
         fro=torch.sqrt(2.0 * m.to(torch.float64)), max_mismatch=mmax,
         mismatch_fraction=mmax / N, defect_fro=math.sqrt(2 * mmax),
         nonzero_pairs=int((m > 0).sum()), total_pairs=u * u, worst_pair=(flat // u, flat % u),
+        scheme=scheme, delta_per_element=delta.max(dim=1).values.clone(),
     )
 
 
 # ----------------------------------------------------------------------------- apply side
-def rotate_tokens(x: torch.Tensor, n, u, g, dim: int = -2) -> torch.Tensor:
+def rotate_tokens(x: torch.Tensor, n, u, g, dim: int = -2, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Act with g on a token sequence: pull-back gather ``y[i] = x[tau~(g^-1)(i)]``.
 
     Args:
         x: tokens ``(..., N, D)`` (token axis ``dim``, default second to last), N = n*n.
         n, u, g: grid side, group order, element (any integer, reduced mod u).
+        scheme: tie-breaking of tau~ (:data:`SCHEMES`; both agree on quarter turns).
     Returns:
         y of the same shape: output position i takes the token sitting where
         R_g^-1 p_i lands.  For u | 4 this is the exact push-forward permutation
@@ -312,11 +469,11 @@ def rotate_tokens(x: torch.Tensor, n, u, g, dim: int = -2) -> torch.Tensor:
     n, u = check_grid(n), check_order(u)
     g = check_element(g, u)
     d = _check_tokens(x, n, dim)
-    idx = _tables(n, u)[0][(-g) % u].to(x.device)
+    idx = _tables(n, u, check_scheme(scheme))[0][(-g) % u].to(x.device)
     return x.index_select(d, idx)
 
 
-def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2) -> torch.Tensor:
+def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Undo a rotation by h on tokens (the tau(h^-1) gather of Eq. fa_equi).
 
     ``out[..., i, :] = x_rot[..., tau~(h)(i), :]``: given the tokens of the image rotated
@@ -330,10 +487,10 @@ def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2) -> torch.Tensor:
     n, u = check_grid(n), check_order(u)
     h = check_element(h, u)
     d = _check_tokens(x_rot, n, dim)
-    return x_rot.index_select(d, _tables(n, u)[0][h].to(x_rot.device))
+    return x_rot.index_select(d, _tables(n, u, check_scheme(scheme))[0][h].to(x_rot.device))
 
 
-def align_all_tokens(x: torch.Tensor, n, u) -> torch.Tensor:
+def align_all_tokens(x: torch.Tensor, n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Batched :func:`align_tokens` over all of C_u (the inner gather of Eq. fa_equi).
 
     Args:
@@ -355,6 +512,6 @@ def align_all_tokens(x: torch.Tensor, n, u) -> torch.Tensor:
     if x.shape[-3] != u:
         raise ValueError(f"expected u = {u} group elements on axis -3, got {x.shape[-3]} (shape {tuple(x.shape)})")
     _check_tokens(x, n, -2)
-    idx = _tables(n, u)[0].to(x.device)                  # (u, N)
+    idx = _tables(n, u, check_scheme(scheme))[0].to(x.device)   # (u, N)
     idx = idx[:, :, None].expand(*x.shape[:-3], u, n * n, x.shape[-1])
     return torch.gather(x, -2, idx)

@@ -51,14 +51,16 @@ def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
     return torch.stack(cols, dim=1).to(dtype)
 
 
-def act_tokens(z: torch.Tensor, g: int, u: int, n: int) -> torch.Tensor:
-    """``A(g) z = [tau~(g) (x) rho_reg(g)] z`` for regular tokens ``(..., N, C*u)``."""
+def act_tokens(z: torch.Tensor, g: int, u: int, n: int, scheme: str = "consistent") -> torch.Tensor:
+    """``A(g) z = [tau~(g) (x) rho_reg(g)] z`` for regular tokens ``(..., N, C*u)``; ``scheme``:
+    the tie-breaking of tau~ (:data:`cyclic.grid.SCHEMES`; both agree on the quarter turns)."""
     from cyclic import rotate_tokens
     C = z.shape[-1] // u
-    return rotate_tokens(Rep.regular(u, C).act(g, z), n, u, g)
+    return rotate_tokens(Rep.regular(u, C).act(g, z), n, u, g, scheme=scheme)
 
 
-def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None, generator=None):
+def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None, generator=None,
+                  scheme: str = "consistent"):
     """Token-level frame averaging, Eqs. (fa_equi) and (fa_inv).
 
     Args:
@@ -71,13 +73,21 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
             an int m = m random elements (always including the identity is NOT enforced);
             or an explicit list of elements.  Missing slots of z_eq are filled with the mean of
             the sampled aligned tokens (an estimate), z_inv averages the sampled copies only.
+        scheme: tie-breaking of the token reassignment tau~ (:data:`cyclic.grid.SCHEMES`).
+            ``"consistent"`` (default): ties broken once per quarter-turn orbit and carried by the
+            exact quarter turns, so ``tau~(h + u/4) = tau~(h) o tau(u/4)`` and z_eq is exactly
+            equivariant (to float round-off) on every quarter turn, for any u divisible by 4.
+            ``"paper"``: the paper's independent argmin per element; its tie winners are not
+            rotation-consistent, so C_8 / C_16 are inexact even on quarter turns (policies
+            trained before the option existed used it).
     Returns:
         ``z_eq`` ``(B, N, D*u)``: D regular fields per token,
         ``z_eq[b, i, d, k] = (1/u) f(h.x)[tau~(h)(i), d]`` with ``h = -k mod u`` -- the ViT
         tokens of the image rotated by h, re-indexed by tau~(h^-1) (cyclic.align_all_tokens)
         and lifted to the regular representation at slot h^-1 (rho_reg(h^-1) applied to the
         token placed at slot 0).  ``z_eq(g.x) = A(g) z_eq(x)`` exactly when tau~ is a
-        homomorphism (u | 4), approximately for C_8 (the defect of App. "Equivariance Analysis").
+        homomorphism (u | 4), approximately for C_8 (the defect of App. "Equivariance Analysis");
+        with ``scheme="consistent"`` also exactly (to round-off) for g in the quarter-turn subgroup.
         ``z_inv`` ``(B, N, D)`` = mean_h f(h.x) (token-wise, unaligned, Eq. fa_inv): exactly invariant.
     All |S| rotated copies go through the ViT in ONE batched call of B*|S| images.
     """
@@ -104,10 +114,10 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
     f = f.unflatten(0, (B, len(elems)))  # (B, |S|, N, D)
     z_inv = f.mean(1)
     if len(elems) == u:
-        aligned = align_all_tokens(f, n, u)  # aligned[:, h, i] = f_h[tau~(h)(i)]
+        aligned = align_all_tokens(f, n, u, scheme=scheme)  # aligned[:, h, i] = f_h[tau~(h)(i)]
     else:
         from cyclic import token_reassignment
-        tau = token_reassignment(n, u).to(f.device)  # (u, N)
+        tau = token_reassignment(n, u, scheme).to(f.device)  # (u, N)
         idx = tau[elems]  # (|S|, N)
         al = torch.gather(f, 2, idx[None, :, :, None].expand(B, -1, -1, D))
         aligned = al.mean(1, keepdim=True).expand(B, u, N, D).clone()

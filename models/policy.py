@@ -94,6 +94,8 @@ class PolicyConfig:
     focus_aux: bool = _opt(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
     focus_relative: bool = _opt(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
     focus_oracle: bool = _opt(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
+    reassignment: str = _opt("consistent", "EquiVLA's token reassignment tau~: consistent (ties broken once per "
+                                           "quarter-turn orbit: exact on quarter turns) | paper (independent argmin)")
 
     def __post_init__(self):
         """Validate every field (a ``ValueError`` names the field, the value and what is allowed)."""
@@ -155,6 +157,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
+    "reassignment": ("choice", ("consistent", "paper")),
 }
 
 
@@ -284,7 +287,8 @@ class Policy(nn.Module):
         if self.variant == "equivla":
             subset = subset if subset is not None else (self.config.fa_subset or None)
             out["z_eq"], out["z_inv"] = frame_average(self.backbone.vit, top, self.u, mask=self.config.mask_top,
-                                                      subset=subset, generator=generator)
+                                                      subset=subset, generator=generator,
+                                                      scheme=self.config.reassignment)
         else:
             if self.config.mask_top:
                 top = top * self._top_mask

@@ -77,7 +77,7 @@ def test_exact_cases_zero_defect_and_homomorphism(n, u):
 def test_paper_defect_table(n):
     """Reproduce Table tab:defect_values (hard-coded published values, rounded as printed)."""
     N, dmax, mmax, pct, fro, nz = PAPER_TABLE[n]
-    r = representation_defect(n, 8)
+    r = representation_defect(n, 8, "paper")  # the paper's scheme reproduces its table
     assert (r.grid, r.order, r.tokens) == (n, 8, N)
     assert abs(r.delta_max - dmax) <= 0.005 + 1e-12
     assert r.max_mismatch == mmax
