@@ -25,7 +25,7 @@ from cyclic import rotate_image
 from models.backbone import Backbone
 from models.equivariance import epsilon_eq
 from models.perceptor import act_tokens, frame_average
-from models.policy import VARIANTS, build_policy
+from models.policy import VARIANTS, PolicyConfig, build_policy
 
 
 def main(argv=None):
@@ -46,7 +46,8 @@ def main(argv=None):
         data = DemoDataset(args.data)
     size, B = bb.image_size, args.batch
     out = {"batch": B, "threads": args.threads, "backbone": "pretrained" if args.backbone else "random",
-           "sizes": dict(vit=bb.config()["vit"], fusion_dim=bb.dim, fields=16, depth=4, heads=4, horizon=16)}
+           "sizes": dict(vit=bb.config()["vit"], fusion_dim=bb.dim, fields=PolicyConfig.fields,
+                         depth=PolicyConfig.depth, heads=PolicyConfig.heads, horizon=PolicyConfig.horizon)}
 
     # ---------------- parameters and train-step time (C_8, cached features)
     pols, batches, opts = {}, {}, {}

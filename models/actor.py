@@ -196,9 +196,9 @@ class EquiActor(nn.Module):
     ``(B, S_c, ctx_fields*u)`` (equivariant mode); masks ``(B, S_c)`` bool, True = attend.
     """
 
-    def __init__(self, u: int = 8, fields: int = 16, depth: int = 4, heads: int = 4, horizon: int = 16,
+    def __init__(self, *, u: int, fields: int, depth: int, heads: int, horizon: int, cond_dim: int,
                  state_rep: str = STATE_REP, action_rep: str = ACTION_REPS["relative"], context: str = "invariant",
-                 ctx_dim: int = 64, ctx_fields: int | None = None, cond_dim: int = 128, extra_rep: str | None = None):
+                 ctx_dim: int = 64, ctx_fields: int | None = None, extra_rep: str | None = None):
         super().__init__()
         if context not in ("invariant", "equivariant"):
             raise ValueError(f"context must be 'invariant' or 'equivariant', got {context!r}")

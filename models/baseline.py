@@ -72,8 +72,8 @@ class DiTLayer(nn.Module):
 class BaselineDiT(nn.Module):
     """Plain DiT flow-matching head of width ``width`` (GR00T N1.5 style)."""
 
-    def __init__(self, width: int = 128, depth: int = 4, heads: int = 4, horizon: int = 16, state_dim: int = 6,
-                 action_dim: int = 5, ctx_dim: int = 64, cond_dim: int = 128, extra_dim: int = 0):
+    def __init__(self, *, width: int, depth: int, heads: int, horizon: int, state_dim: int, action_dim: int,
+                 cond_dim: int, ctx_dim: int = 64, extra_dim: int = 0):
         super().__init__()
         self.width, self.depth, self.heads, self.horizon = width, depth, heads, horizon
         self.state_dim, self.action_dim, self.ctx_dim = state_dim, action_dim, ctx_dim

@@ -48,7 +48,7 @@ def test_equiactor_invariant_context_velocity_and_chunk(u, control):
     """Prop. flow_equivariance: velocity and the whole Euler-integrated chunk, noise rotated."""
     arep = {"relative": AREP, "absolute": SREP}[control]
     torch.manual_seed(0)
-    m = _perturb(EquiActor(u=u, fields=4, depth=2, heads=2, horizon=5, action_rep=arep, ctx_dim=8), 0.1).eval()
+    m = _perturb(EquiActor(u=u, fields=4, depth=2, heads=2, horizon=5, cond_dim=32, action_rep=arep, ctx_dim=8), 0.1).eval()
     ar, sr = Rep(arep, u), Rep(SREP, u)
     A = ar.dim
     a, s, ctx, k = torch.randn(3, 5, A), torch.randn(3, 6), torch.randn(3, 7, 8), torch.rand(3)
@@ -70,7 +70,8 @@ def test_equiactor_invariant_context_velocity_and_chunk(u, control):
 @pytest.mark.parametrize("u", [4, 8])
 def test_equiactor_equivariant_context(u):
     torch.manual_seed(0)
-    m = _perturb(EquiActor(u=u, fields=4, depth=1, heads=2, horizon=4, context="equivariant", ctx_fields=3, ctx_dim=8), 0.1).eval()
+    m = _perturb(EquiActor(u=u, fields=4, depth=1, heads=2, horizon=4, cond_dim=32, context="equivariant", ctx_fields=3,
+                             ctx_dim=8), 0.1).eval()
     ar, sr, R = Rep(AREP, u), Rep(SREP, u), Rep("3xreg", u)
     a, s, ce, ci, k = torch.randn(2, 4, 5), torch.randn(2, 6), torch.randn(2, 6, 3 * u), torch.randn(2, 5, 8), torch.rand(2)
     with torch.no_grad():

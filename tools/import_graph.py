@@ -13,7 +13,7 @@ Rules checked (exit status 1 when one is broken):
 * nothing imports ``train``, ``eval``, ``bench``, ``experiments`` or ``tools`` (tests load the
   two scripts by path with :func:`runpy.run_path` to drive their ``main`` in-process; that is a
   test running a script, not a module depending on it, and it is listed separately);
-* no ``sys.path.insert`` / ``sys.path.append`` anywhere (but in this file, which names them).
+* no ``sys.path`` manipulation (insert / append) anywhere.
 """
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("cyclic", "safeio", "models", "sim")
 LEAVES = ("train", "eval", "bench", "experiments", "tools")
+PATH_HACKS = tuple("sys.path." + verb for verb in ("insert", "append"))  # spelt apart: this file is clean too
 ALLOWED = {"cyclic": set(), "safeio": set(), "sim": {"safeio"}, "models": {"cyclic", "safeio"}}
 
 
@@ -50,7 +51,7 @@ def scan() -> tuple[dict, list, list]:
         if src is None:
             continue
         text = path.read_text()
-        if path.name != "import_graph.py" and ("sys.path.insert" in text or "sys.path.append" in text):
+        if any(needle in text for needle in PATH_HACKS):
             path_hacks.append(str(path.relative_to(ROOT)))
         for node in ast.walk(ast.parse(text)):
             names = []
