@@ -198,7 +198,8 @@ def run_case(mode, u, B, args, sizes, bf16, compiled, ref=None):
     return out
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(prog="python3 -m bench.bench_head", description=__doc__.split("\n")[0])
     ap.add_argument("--orders", type=int, nargs="+", default=[4, 8, 16])
     ap.add_argument("--batches", type=int, nargs="+", default=[64, 256], help="training-step batches")
@@ -218,21 +219,27 @@ def main(argv=None):
                     help="also time models/actor.py + baseline.py as of git revision REV (same weights), "
                          "interleaved: before/after numbers of a change from one run")
     ap.add_argument("--quick", action="store_true", help="tiny smoke run: small heads, 2 rounds")
-    args = ap.parse_args(argv)
-    if args.quick:
-        args.width, args.depth, args.heads, args.horizon, args.cond_dim = 64, 1, 2, 4, 32
-        args.batches, args.infer_batches, args.rounds, args.flow_steps = [8], [1], 2, 2
-        args.orders = [u for u in args.orders if 64 % u == 0 and (64 // u) % 2 == 0] or [4]
-    torch.set_num_threads(args.threads)
-    bb = Backbone() if not args.quick else Backbone(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
-    sizes = dict(top_tokens=bb.num_tokens, wrist_tokens=bb.wrist_grid ** 2, lang_tokens=bb.tokenizer.max_len,
-                 ctx_dim=bb.dim)
-    del bb
-    print(json.dumps({"bench": "head", "config": {k: v for k, v in vars(args).items()}, "context_sizes": sizes,
-                      "torch": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
-    ref = load_ref_modules(args.ref) if args.ref else None
+    return ap
+
+
+def _apply_quick(args) -> None:
+    """``--quick``: small heads, one batch each, 2 rounds, the group orders that fit width 64."""
+    args.width, args.depth, args.heads, args.horizon, args.cond_dim = 64, 1, 2, 4, 32
+    args.batches, args.infer_batches, args.rounds, args.flow_steps = [8], [1], 2, 2
+    args.orders = [u for u in args.orders if 64 % u == 0 and (64 // u) % 2 == 0] or [4]
+
+
+def _context_sizes(quick: bool) -> dict:
+    """Token counts and width of the context the policy's default (``--quick``: tiny) backbone feeds."""
+    bb = Backbone() if not quick else Backbone(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
+    return dict(top_tokens=bb.num_tokens, wrist_tokens=bb.wrist_grid ** 2, lang_tokens=bb.tokenizer.max_len,
+                ctx_dim=bb.dim)
+
+
+def _run_cases(args, sizes: dict, ref) -> list:
+    """Every case (fp32 and bf16 eager, then with ``--compile`` the compiled fp32 heads), each
+    result printed as one JSON line as it is done."""
     results = []
-    t0 = time.perf_counter()
     dtypes = [False] if args.no_bf16 else [False, True]
     for bf16 in dtypes:
         for u in args.orders:
@@ -252,23 +259,35 @@ def main(argv=None):
                              "error": f"{type(e).__name__}: {str(e)[:200]}"}
                     results.append(r)
                     print(json.dumps(r), flush=True)
+    return results
+
+
+def _ratio_summary(rows: list) -> dict:
+    """Per mode and equivariant head: the worst ratio to the baseline over ``rows``, where, all
+    ratios, and whether the worst meets the target."""
+    s = {}
+    for mode in ("train", "infer"):
+        for v in ("equiactor", "equivla"):
+            rs = [(r["ratio_vs_baseline"][v], r["u"], r["batch"]) for r in rows
+                  if r["mode"] == mode and v in r["ratio_vs_baseline"]]
+            if rs:
+                worst = max(rs)
+                s[f"{mode}_{v}"] = {"max_ratio": worst[0], "at": f"C_{worst[1]} B={worst[2]}",
+                                    "ratios": {f"C_{u}/B{B}": x for x, u, B in rs},
+                                    "meets_target": worst[0] <= TARGETS[mode]}
+    return s
+
+
+def _summary(results: list, args, ref, t0: float) -> dict:
+    """The summary line: worst ratios per dtype (fp32, bf16, compiled), bf16 / fp32 per head and
+    case, and with ``--ref`` the speed-ups over that revision."""
     summ = {"bench": "head", "summary": True, "targets": TARGETS, "wall_s": round(time.perf_counter() - t0, 1)}
     for key in ("fp32", "bf16", "compiled"):
         rows = [r for r in results if "ratio_vs_baseline" in r
                 and (r["compiled"] if key == "compiled" else (not r["compiled"] and r["dtype"] == key))]
         if not rows:
             continue
-        s = {}
-        for mode in ("train", "infer"):
-            for v in ("equiactor", "equivla"):
-                rs = [(r["ratio_vs_baseline"][v], r["u"], r["batch"]) for r in rows
-                      if r["mode"] == mode and v in r["ratio_vs_baseline"]]
-                if rs:
-                    worst = max(rs)
-                    s[f"{mode}_{v}"] = {"max_ratio": worst[0], "at": f"C_{worst[1]} B={worst[2]}",
-                                        "ratios": {f"C_{u}/B{B}": x for x, u, B in rs},
-                                        "meets_target": worst[0] <= TARGETS[mode]}
-        summ[key] = s
+        summ[key] = _ratio_summary(rows)
     # bf16 / fp32 per head (is autocast worth it on this CPU?)
     fp = {(r["mode"], r["u"], r["batch"]): r for r in results if not r["compiled"] and r.get("dtype") == "fp32"}
     bf = [r for r in results if not r["compiled"] and r.get("dtype") == "bf16"]
@@ -280,6 +299,21 @@ def main(argv=None):
         summ["ref"] = args.ref
         summ["speedup_vs_ref"] = {f"{r['mode']}_{r['dtype']}_C{r['u']}_B{r['batch']}": r["speedup_vs_ref"]
                                   for r in results if "speedup_vs_ref" in r}
+    return summ
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if args.quick:
+        _apply_quick(args)
+    torch.set_num_threads(args.threads)
+    sizes = _context_sizes(args.quick)
+    print(json.dumps({"bench": "head", "config": {k: v for k, v in vars(args).items()}, "context_sizes": sizes,
+                      "torch": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
+    ref = load_ref_modules(args.ref) if args.ref else None
+    t0 = time.perf_counter()
+    results = _run_cases(args, sizes, ref)
+    summ = _summary(results, args, ref, t0)
     print(json.dumps(summ), flush=True)
     return results, summ
 

@@ -198,6 +198,52 @@ def try_escnn(u, C):
         return None, f"skipped: {type(e).__name__}: {e}"[:200]
 
 
+def _mode_steps(layer, u, D, rows, mode, modules: dict, auto_module, dense_module, compiled: dict, x, g,
+                bf16: bool, compile_failures: list) -> dict:
+    """The timed steps of one mode: every module of ``modules``, with ``bf16`` (not in forward
+    mode) the bf16-autocast dense and equivariant sides, and the ``compiled`` ones (compiled
+    here; a failure is recorded in ``compile_failures`` and the step dropped)."""
+    steps = {}
+    for n, m in modules.items():
+        steps[n] = make_step(m, mode, x, g)
+    if bf16 and mode != "forward":
+        steps["dense_bf16"] = make_step(dense_module, mode, x, g, bf16=True)
+        steps["eq_bf16"] = make_step(auto_module, mode, x, g, bf16=True)
+    for n, m in compiled.items():
+        key = (layer, u, D, rows, mode, n)
+        try:
+            cm = torch.compile(m, dynamic=False)
+            f = make_step(cm, mode, x, g)
+            f()  # compile now, so a failure is reported instead of timed
+            steps[n] = f
+        except Exception as e:  # noqa: BLE001
+            compile_failures.append({"case": key, "error": f"{type(e).__name__}: {e}"[:300]})
+    return steps
+
+
+def _ratios(layer, ms: dict, auto: str) -> dict:
+    """Cost ratios of one case from the median ms per step (``auto``: the equivariant side's name)."""
+    eq_ms = ms[auto]
+    ratio = {"eq_vs_dense": eq_ms / ms["dense"]}
+    if layer == "linear":
+        ratio["dense_path_vs_dense"] = ms["eq_dense_path"] / ms["dense"]
+        ratio["fourier_path_vs_dense"] = ms["eq_fourier_path"] / ms["dense"]
+        ratio["fourier_vs_dense_path"] = ms["eq_fourier_path"] / ms["eq_dense_path"]
+        if "escnn" in ms:
+            ratio["escnn_vs_dense"] = ms["escnn"] / ms["dense"]
+    if layer == "attention":
+        ratio["eq_vs_torch_mha"] = eq_ms / ms["torch_mha"]
+        ratio["eq_vs_best_dense"] = eq_ms / min(ms["dense"], ms["torch_mha"])
+    if "eq_bf16" in ms:
+        ratio["bf16_eq_vs_dense"] = ms["eq_bf16"] / ms["dense_bf16"]
+        ratio["bf16_vs_fp32_dense"] = ms["dense_bf16"] / ms["dense"]
+        ratio["bf16_vs_fp32_eq"] = ms["eq_bf16"] / eq_ms
+    if "eq_compiled" in ms and "dense_compiled" in ms:
+        ratio["compiled_eq_vs_dense"] = ms["eq_compiled"] / ms["dense_compiled"]
+        ratio["compiled_vs_eager_eq"] = ms["eq_compiled"] / eq_ms
+    return ratio
+
+
 def run_case(layer, u, D, rows, args, emit, compile_failures):
     dense, eq, auto, auto_module = build_modules(layer, u, D, args)
     if layer == "attention":
@@ -218,40 +264,10 @@ def run_case(layer, u, D, rows, args, emit, compile_failures):
     bf16 = u in args.bf16_orders
     results = []
     for mode in args.modes:
-        steps = {}
-        for n, m in {**dense, **eq, **extra}.items():
-            steps[n] = make_step(m, mode, x, g)
-        if bf16 and mode != "forward":
-            steps["dense_bf16"] = make_step(dense["dense"], mode, x, g, bf16=True)
-            steps["eq_bf16"] = make_step(auto_module, mode, x, g, bf16=True)
-        for n, m in compiled.items():
-            key = (layer, u, D, rows, mode, n)
-            try:
-                cm = torch.compile(m, dynamic=False)
-                f = make_step(cm, mode, x, g)
-                f()  # compile now, so a failure is reported instead of timed
-                steps[n] = f
-            except Exception as e:  # noqa: BLE001
-                compile_failures.append({"case": key, "error": f"{type(e).__name__}: {e}"[:300]})
+        steps = _mode_steps(layer, u, D, rows, mode, {**dense, **eq, **extra}, auto_module, dense["dense"], compiled,
+                            x, g, bf16, compile_failures)
         ms, rounds, inner = interleaved(steps, args)
-        eq_ms = ms[auto]
-        ratio = {"eq_vs_dense": eq_ms / ms["dense"]}
-        if layer == "linear":
-            ratio["dense_path_vs_dense"] = ms["eq_dense_path"] / ms["dense"]
-            ratio["fourier_path_vs_dense"] = ms["eq_fourier_path"] / ms["dense"]
-            ratio["fourier_vs_dense_path"] = ms["eq_fourier_path"] / ms["eq_dense_path"]
-            if "escnn" in ms:
-                ratio["escnn_vs_dense"] = ms["escnn"] / ms["dense"]
-        if layer == "attention":
-            ratio["eq_vs_torch_mha"] = eq_ms / ms["torch_mha"]
-            ratio["eq_vs_best_dense"] = eq_ms / min(ms["dense"], ms["torch_mha"])
-        if "eq_bf16" in ms:
-            ratio["bf16_eq_vs_dense"] = ms["eq_bf16"] / ms["dense_bf16"]
-            ratio["bf16_vs_fp32_dense"] = ms["dense_bf16"] / ms["dense"]
-            ratio["bf16_vs_fp32_eq"] = ms["eq_bf16"] / eq_ms
-        if "eq_compiled" in ms and "dense_compiled" in ms:
-            ratio["compiled_eq_vs_dense"] = ms["eq_compiled"] / ms["dense_compiled"]
-            ratio["compiled_vs_eager_eq"] = ms["eq_compiled"] / eq_ms
+        ratio = _ratios(layer, ms, auto)
         rec = {"layer": layer, "u": u, "width": D, "fields": D // u, "rows": rows, "mode": mode,
                "eq_side": auto, "ms": {k: round(v, 4) for k, v in ms.items()},
                "ratio": {k: round(v, 4) for k, v in ratio.items()}, "rounds": rounds, "inner": inner}
@@ -324,7 +340,8 @@ def summarise(results, constructions, compile_failures, escnn_status):
     return {"summary": summ}
 
 
-def main():
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring); ``None`` defaults depend on ``--quick``."""
     ap = argparse.ArgumentParser(prog="python3 -m bench.bench_layers",
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--orders", default="4,8,16")
@@ -350,7 +367,12 @@ def main():
     ap.add_argument("--construct-reps", type=int, default=None, help="constructions timed per layer (default 3; --quick 1)")
     ap.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
     ap.add_argument("--json-out", default=None, help="also write every JSON line to this file")
-    args = ap.parse_args()
+    return ap
+
+
+def _resolve_args(ap: argparse.ArgumentParser, args) -> None:
+    """Fill the ``None`` defaults (full or ``--quick``), parse the comma lists, check the layer
+    and mode names (``ap.error`` on an unknown one)."""
     defaults = dict(widths="128,256,512,1536", batches="64,2048", seq=32, rounds=11, budget=0.6, sample_ms=10.0,
                     construct_reps=3)
     if args.quick:
@@ -368,23 +390,23 @@ def main():
     for s in args.modes:
         if s not in MODES:
             ap.error(f"unknown mode {s!r}; choose from {MODES}")
-    torch.set_num_threads(args.threads)
-    sink = open(args.json_out, "w") if args.json_out else None
 
+
+def _emitter(sink):
+    """``emit(rec)``: print ``rec`` as one JSON line (flushed) and append it to ``sink`` if any."""
     def emit(rec):
         line = json.dumps(rec)
         print(line, flush=True)
         if sink:
             sink.write(line + "\n")
             sink.flush()
+    return emit
 
-    t_start = time.perf_counter()
-    _, escnn_status = try_escnn(4, 1)
-    args.escnn_module = True if escnn_status == "timed" else None
-    emit({"config": {k: v for k, v in vars(args).items() if k != "escnn_module"}, "torch": torch.__version__,
-          "threads": torch.get_num_threads(), "escnn": escnn_status, "targets": TARGETS})
-    constructions = construction_times(args, emit)
-    results, compile_failures = [], []
+
+def _layer_cases(args, emit, compile_failures: list) -> list:
+    """Every (layer, order, width, rows) case; widths the order (and heads) do not divide are
+    reported as skipped."""
+    results = []
     for layer in args.layers:
         for u in args.orders:
             for D in args.widths:
@@ -393,6 +415,24 @@ def main():
                     continue
                 for rows in args.batches:
                     results += run_case(layer, u, D, rows, args, emit, compile_failures)
+    return results
+
+
+def main():
+    ap = build_parser()
+    args = ap.parse_args()
+    _resolve_args(ap, args)
+    torch.set_num_threads(args.threads)
+    sink = open(args.json_out, "w") if args.json_out else None
+    emit = _emitter(sink)
+    t_start = time.perf_counter()
+    _, escnn_status = try_escnn(4, 1)
+    args.escnn_module = True if escnn_status == "timed" else None
+    emit({"config": {k: v for k, v in vars(args).items() if k != "escnn_module"}, "torch": torch.__version__,
+          "threads": torch.get_num_threads(), "escnn": escnn_status, "targets": TARGETS})
+    constructions = construction_times(args, emit)
+    compile_failures = []
+    results = _layer_cases(args, emit, compile_failures)
     summ = summarise(results, constructions, compile_failures, escnn_status)
     summ["summary"]["wall_s"] = round(time.perf_counter() - t_start, 1)
     emit(summ)

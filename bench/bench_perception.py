@@ -224,7 +224,8 @@ def bench_sfa(bb, args, ref=None):
     return out
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(prog="python3 -m bench.bench_perception", description=__doc__.split("\n")[0])
     ap.add_argument("--orders", type=int, nargs="+", default=[4, 8, 16])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 32], help="image batches of (a) and (c)")
@@ -250,24 +251,21 @@ def main(argv=None):
     ap.add_argument("--ref", default=None, metavar="REV",
                     help="(c): also time frame_average of models/perceptor.py as of git revision REV, interleaved")
     ap.add_argument("--quick", action="store_true", help="tiny smoke run: small backbone and policy")
-    args = ap.parse_args(argv)
-    if args.quick:
-        args.orders = [u for u in args.orders if u <= 8] or [4]
-        args.batches, args.rounds, args.train_rounds, args.train_batch = [1, 4], 2, 2, 4
-        args.noise_samples, args.frames, args.fields, args.depth, args.heads, args.horizon = 1, 8, 2, 1, 2, 4
-        args.eq_images, args.trials = 2, 1
-    torch.set_num_threads(args.threads)
-    if args.backbone:
-        bb = Backbone.load(args.backbone)
-    else:
-        torch.manual_seed(0)
-        bb = Backbone(**QUICK_BACKBONE) if args.quick else Backbone()
-    bb.freeze()
-    print(json.dumps({"bench": "perception", "config": vars(args), "torch": torch.__version__,
-                      "threads": torch.get_num_threads(), "backbone": args.backbone or "random init",
-                      "vit": bb.config()["vit"], "grid": bb.grid}), flush=True)
+    return ap
+
+
+def _apply_quick(args) -> None:
+    """``--quick``: orders up to 8, tiny batches, rounds, dataset and policy."""
+    args.orders = [u for u in args.orders if u <= 8] or [4]
+    args.batches, args.rounds, args.train_rounds, args.train_batch = [1, 4], 2, 2, 4
+    args.noise_samples, args.frames, args.fields, args.depth, args.heads, args.horizon = 1, 8, 2, 1, 2, 4
+    args.eq_images, args.trials = 2, 1
+
+
+def _run_parts(bb: Backbone, args) -> dict:
+    """The selected parts (``--parts``): (a) ``fa``, (b) ``cache``, (c) ``sfa`` (with ``--ref``
+    also the reference revision's frame averaging)."""
     parts = set(args.parts.split(","))
-    t0 = time.perf_counter()
     res = {}
     if "fa" in parts:
         res["fa"] = bench_fa(bb, args)
@@ -279,6 +277,11 @@ def main(argv=None):
             from bench.common import load_ref_modules
             ref = load_ref_modules(args.ref, ("perceptor",))["perceptor"]
         res["sfa"] = bench_sfa(bb, args, ref)
+    return res
+
+
+def _summary(res: dict, t0: float) -> dict:
+    """The summary line: the headline ratios of each part that ran."""
     summ = {"bench": "perception", "summary": True, "wall_s": round(time.perf_counter() - t0, 1)}
     if res.get("fa"):
         summ["fa_over_vit1"] = {f"C_{r['u']}/B{r['batch']}": r["ratio_fa_over_vit1"] for r in res["fa"]}
@@ -289,6 +292,26 @@ def main(argv=None):
         summ["sfa_eq_err"] = {f"k={r['k']}": r["eq_err"] for r in res["sfa"]}
         summ["sfa_time_ratio"] = {f"k={r['k']}": {b: t["ratio_sfa_over_full"] for b, t in r["timing"].items()}
                                   for r in res["sfa"]}
+    return summ
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if args.quick:
+        _apply_quick(args)
+    torch.set_num_threads(args.threads)
+    if args.backbone:
+        bb = Backbone.load(args.backbone)
+    else:
+        torch.manual_seed(0)
+        bb = Backbone(**QUICK_BACKBONE) if args.quick else Backbone()
+    bb.freeze()
+    print(json.dumps({"bench": "perception", "config": vars(args), "torch": torch.__version__,
+                      "threads": torch.get_num_threads(), "backbone": args.backbone or "random init",
+                      "vit": bb.config()["vit"], "grid": bb.grid}), flush=True)
+    t0 = time.perf_counter()
+    res = _run_parts(bb, args)
+    summ = _summary(res, t0)
     print(json.dumps(summ), flush=True)
     return res, summ
 

@@ -385,6 +385,19 @@ def auto_path(in_fields: int, out_fields: int, u: int) -> str:
     return "fourier" if min(in_fields, out_fields) * u >= (512 if u >= 8 else 1024) else "dense"
 
 
+def _check_layer_args(in_rep, out_rep, bias) -> None:
+    """Check the arguments of :class:`EquivariantLinear`: two ``Rep`` of the same C_u and a
+    bool ``bias``."""
+    if not isinstance(in_rep, Rep) or not isinstance(out_rep, Rep):
+        raise ValueError(f"in_rep and out_rep must be cyclic.Rep, got {type(in_rep).__name__} and {type(out_rep).__name__}")
+    if in_rep.u != out_rep.u:
+        raise ValueError(
+            f"mismatched group orders: in_rep is a representation of C_{in_rep.u}, out_rep of C_{out_rep.u}"
+        )
+    if not isinstance(bias, (bool, np.bool_)):
+        raise ValueError(f"bias must be True or False, got {bias!r}")
+
+
 class EquivariantLinear(nn.Module):
     """Equivariant linear layer ``y = W x + b`` from ``in_rep`` to ``out_rep``.
 
@@ -427,14 +440,7 @@ class EquivariantLinear(nn.Module):
 
     def __init__(self, in_rep: Rep, out_rep: Rep, bias: bool = True, path: str = "auto"):
         super().__init__()
-        if not isinstance(in_rep, Rep) or not isinstance(out_rep, Rep):
-            raise ValueError(f"in_rep and out_rep must be cyclic.Rep, got {type(in_rep).__name__} and {type(out_rep).__name__}")
-        if in_rep.u != out_rep.u:
-            raise ValueError(
-                f"mismatched group orders: in_rep is a representation of C_{in_rep.u}, out_rep of C_{out_rep.u}"
-            )
-        if not isinstance(bias, (bool, np.bool_)):
-            raise ValueError(f"bias must be True or False, got {bias!r}")
+        _check_layer_args(in_rep, out_rep, bias)
         self.in_rep, self.out_rep, self.u = in_rep, out_rep, in_rep.u
         self.in_features, self.out_features = in_rep.dim, out_rep.dim
         fan_in = max(in_rep.dim, 1)
@@ -448,35 +454,8 @@ class EquivariantLinear(nn.Module):
             self.weight = nn.Parameter(torch.empty(co, ci, u).uniform_(-bound, bound))
             self._pairs = {}
         else:
-            self._pairs = {}  # "j_i" -> (d_out, d_in) of the block pair with a non-zero Hom space
-            for jj, ((mo, bo), so) in enumerate(zip(out_rep.terms, out_rep.slices())):
-                for ii, ((mi, bi), si) in enumerate(zip(in_rep.terms, in_rep.slices())):
-                    exact = _hom_basis_np(bi, bo, self.u)  # float64 original, cached per block pair
-                    nb = exact.shape[0]
-                    if nb == 0:
-                        continue
-                    do, di = exact.shape[1], exact.shape[2]
-                    # Variance so that E||block||_F^2 matches a dense Kaiming-uniform init.
-                    norm2 = float((exact ** 2).sum())
-                    bound = math.sqrt(3.0 * do * di / (fan_in * norm2))
-                    name = f"weight_{jj}_{ii}"
-                    self.register_parameter(name, nn.Parameter(torch.empty(mo, mi, nb).uniform_(-bound, bound)))
-                    self.register_buffer(f"_basis_{jj}_{ii}", torch.tensor(exact, dtype=dtype), persistent=False)
-                    self._pairs[f"{jj}_{ii}"] = (do, di)
-        # The fixed subspace of rho_out, one row per bias parameter (max entry 1, so each
-        # parameter is the value it adds) -- built block by block, see fixed_subspace_basis.
-        k = _num_fixed(out_rep)
-        if bias and k > 0:
-            self.bias = nn.Parameter(torch.zeros(k))
-        else:
-            self.register_parameter("bias", None)
-        # for pure regular outputs the fixed subspace is one constant per field, in field
-        # order: a repeat instead of a matmul (same function), and no basis buffer.
-        self._bias_repeat = self.circulant and self.bias is not None
-        if self.bias is not None and not self._bias_repeat:
-            self.register_buffer("_bias_basis", torch.tensor(_fixed_subspace_np(out_rep), dtype=dtype), persistent=False)
-        else:
-            self._bias_basis = None
+            self._init_block_weights(fan_in, dtype)
+        self._init_bias(bias, dtype)
         # every tensor the weights are built from, by attribute name (read through getattr
         # when a parametrization or a pruning hook has replaced the plain parameter)
         self._param_names = tuple(self._parameters)
@@ -487,6 +466,48 @@ class EquivariantLinear(nn.Module):
         # path="auto" decision for this layer's shape (see auto_path)
         self._auto_fourier = self.circulant and auto_path(
             in_rep.num_regular_fields, out_rep.num_regular_fields, self.u) == "fourier"
+
+    def _init_block_weights(self, fan_in: int, dtype) -> None:
+        """The general (not pure regular) case: for each pair (output term j, input term i)
+        with a non-zero Hom space, a parameter ``weight_{j}_{i}`` ``(m_out_j, m_in_i,
+        n_basis_ji)`` (Kaiming-uniform-matched init, drawn in pair order) and the basis buffer
+        ``_basis_{j}_{i}`` ``(n_basis_ji, d_out_j, d_in_i)``; ``_pairs`` maps ``"j_i"`` to
+        ``(d_out_j, d_in_i)``."""
+        self._pairs = {}  # "j_i" -> (d_out, d_in) of the block pair with a non-zero Hom space
+        for jj, ((mo, bo), so) in enumerate(zip(self.out_rep.terms, self.out_rep.slices())):
+            for ii, ((mi, bi), si) in enumerate(zip(self.in_rep.terms, self.in_rep.slices())):
+                exact = _hom_basis_np(bi, bo, self.u)  # float64 original, cached per block pair
+                nb = exact.shape[0]
+                if nb == 0:
+                    continue
+                do, di = exact.shape[1], exact.shape[2]
+                # Variance so that E||block||_F^2 matches a dense Kaiming-uniform init.
+                norm2 = float((exact ** 2).sum())
+                bound = math.sqrt(3.0 * do * di / (fan_in * norm2))
+                name = f"weight_{jj}_{ii}"
+                self.register_parameter(name, nn.Parameter(torch.empty(mo, mi, nb).uniform_(-bound, bound)))
+                self.register_buffer(f"_basis_{jj}_{ii}", torch.tensor(exact, dtype=dtype), persistent=False)
+                self._pairs[f"{jj}_{ii}"] = (do, di)
+
+    def _init_bias(self, bias: bool, dtype) -> None:
+        """``bias`` ``(k,)`` zeros (k = dim of rho_out's fixed subspace; ``None`` when k = 0 or
+        not ``bias``) and the ``_bias_basis`` buffer ``(k, out_rep.dim)`` mapping it to the
+        output (``None`` for pure regular outputs, where the bias is repeated per field)."""
+        # The fixed subspace of rho_out, one row per bias parameter (max entry 1, so each
+        # parameter is the value it adds) -- built block by block, see fixed_subspace_basis.
+        k = _num_fixed(self.out_rep)
+        if bias and k > 0:
+            self.bias = nn.Parameter(torch.zeros(k))
+        else:
+            self.register_parameter("bias", None)
+        # for pure regular outputs the fixed subspace is one constant per field, in field
+        # order: a repeat instead of a matmul (same function), and no basis buffer.
+        self._bias_repeat = self.circulant and self.bias is not None
+        if self.bias is not None and not self._bias_repeat:
+            self.register_buffer("_bias_basis", torch.tensor(_fixed_subspace_np(self.out_rep), dtype=dtype),
+                                 persistent=False)
+        else:
+            self._bias_basis = None
 
     # -- execution path (a validated plain attribute) -------------------------------------
     @property

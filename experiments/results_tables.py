@@ -146,16 +146,8 @@ def angle_table(d, kind, title, episodes=10, away=()):
               + "".join(far_cell))
 
 
-def main():
-    ap = argparse.ArgumentParser(prog="python3 -m experiments.results_tables",
-                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dir", default="docs/results")
-    ap.add_argument("--runs", default="runs", help="where the runs' metrics.jsonl live (runs/v1 for the first configuration)")
-    a = ap.parse_args()
-    global RUNS, ARCHIVE
-    d, RUNS = Path(a.dir), Path(a.runs)
-    ARCHIVE = d / "metrics"
-
+def _table_place(d: Path) -> None:
+    """Table 1: success on ``place`` per variant and seed, pooled, and the training times."""
     print("### 1. Success on `place` (50 evaluation episodes per seed; Wilson 95% CI)\n")
     print("| method | seed 0 | seed 1 | pooled | training loop wall time (s0, s1) |\n|---|---|---|---|---|")
     for v, name in VARIANTS:
@@ -163,7 +155,10 @@ def main():
         print(f"| {name} | {cell(s[0])} | {cell(s[1])} | {cell(pooled(s))} | "
               f"{train_time(f'place-{v}-s0')}, {train_time(f'place-{v}-s1')} |")
 
-    tasks = ("place", "pick_place", "stack", "align")
+
+def _table_all_tasks(d: Path, tasks: tuple) -> None:
+    """Table 1b: the four-task policies per task, pooled and per seed; then their end-of-training
+    losses and the focus table."""
     seeds = [i for i in (0, 1) if any(load(d, f"success-all-{v}-s{i}.json") for v, _ in VARIANTS)]
     which = "the two seeds pooled" if len(seeds) == 2 else (f"seed {seeds[0]} only" if seeds else "no seed evaluated yet")
     print("\n### 1b. Every task: one four-task policy per variant and seed "
@@ -185,6 +180,9 @@ def main():
               f"{end_losses(f'all-{v}-s0')} | {end_losses(f'all-{v}-s1')} |")
     focus_table(d, tasks)
 
+
+def _table_absolute(d: Path) -> None:
+    """Table 1c: absolute against relative control on ``place``."""
     print("\n### 1c. Absolute control on `place` (seed 0, 50 episodes)\n")
     has_abs = any(load(d, f"success-place-abs-{v}-s0.json") for v, _ in VARIANTS)
     print("| method | relative (seed 0, from table 1) | absolute | training loop wall time (absolute) |\n|---|---|---|---|"
@@ -193,6 +191,9 @@ def main():
         print(f"| {name} | {cell(success_of(d, f'place-{v}-s0'))} | {cell(success_of(d, f'place-abs-{v}-s0'))} | "
               f"{train_time(f'place-abs-{v}-s0')} |")
 
+
+def _table_language(d: Path) -> None:
+    """Table 1d: the language ablation on ``place`` (and the garbled-instruction era's runs)."""
     old = d / "v3-garbled"
     print("\n### 1d. Language ablation on `place` (50 episodes each)\n")
     print("| method | s1, correct instruction | s1, `--instruction ''` | s1, correct instruction, the demonstrations' "
@@ -202,8 +203,9 @@ def main():
         print(f"| {name} | {cell(success_of(d, f'place-{v}-s1'))} | {cell(success_of(d, f'place-{v}-s1-noinstr'))} | "
               f"{cell(success_of(d, f'place-{v}-s1-demoscenes'))} | {cell(bug[0])}, {cell(bug[1])} |")
 
-    angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
-                "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
+
+def _table_equivariance(d: Path) -> None:
+    """Table 3: epsilon_eq per run, per angle, and its ratio to the baseline's."""
     print("\n### 3. Equivariance error epsilon_eq (C_8, 32 observations)\n")
     j = load(d, "equivariance-place.json")
     if j:
@@ -217,6 +219,9 @@ def main():
     else:
         print("(not produced yet)")
 
+
+def _table_sample_efficiency(d: Path) -> None:
+    """Table 4: success with 10%, 40% and 100% of the demonstrations."""
     print("\n### 4. Sample efficiency (fraction of the 100 demonstrations; 50 episodes)\n")
     print("| method | 10% | 40% | 100% (seed 0) | training loop wall time (10%, 40%) |\n|---|---|---|---|---|")
     for v, name in VARIANTS:
@@ -226,12 +231,35 @@ def main():
         times = ", ".join(train_time(f"place-{v}-f{f}") for f in ("0.1", "0.4"))
         print(f"| {name} | " + " | ".join(cells) + f" | {times} |")
 
+
+def _table_group_order(d: Path) -> None:
+    """Table 5: EquiVLA's success and training time per group order."""
     print("\n### 5. Group order (EquiVLA; 50 episodes; training loop wall time)\n")
     print("| C_u | success | training loop |\n|---|---|---|")
     for u, run in ((4, "place-equivla-c4"), (8, "place-equivla-s0"), (16, "place-equivla-c16"),
                    ("8, rerun with the C_16 run's backbone", "place-equivla-s0-rerun")):
         print(f"| C_{u} | {cell(success_of(d, run))} | {train_time(run)} |")
 
+
+def main():
+    ap = argparse.ArgumentParser(prog="python3 -m experiments.results_tables",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dir", default="docs/results")
+    ap.add_argument("--runs", default="runs", help="where the runs' metrics.jsonl live (runs/v1 for the first configuration)")
+    a = ap.parse_args()
+    global RUNS, ARCHIVE
+    d, RUNS = Path(a.dir), Path(a.runs)
+    ARCHIVE = d / "metrics"
+
+    _table_place(d)
+    _table_all_tasks(d, ("place", "pick_place", "stack", "align"))
+    _table_absolute(d)
+    _table_language(d)
+    angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
+                "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
+    _table_equivariance(d)
+    _table_sample_efficiency(d)
+    _table_group_order(d)
     angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
 
 

@@ -24,11 +24,14 @@ k = 0, the noisy end; inference integrates ``k: 0 -> 1`` with ``flow_steps`` Eul
 Images: ``top``/``wrist`` as uint8 ``(B, H, W, 3)`` (the sim's format) or float ``(B, 3, H, W)``
 in [0, 1].  The top image is multiplied by the inscribed-disk mask (``mask_top=True``) for every
 variant, so all variants see the same pixels.
+
+Why one file of over 500 lines: the policy, its config with the validation rules, and its
+directory format (save_pretrained / from_pretrained) are one contract -- what a policy is, what
+rebuilds it, what is on disk -- kept side by side so they cannot drift apart.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import tempfile
@@ -427,19 +430,7 @@ class Policy(nn.Module):
         ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
         extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
         an = self.action_norm.normalize(a)
-        aux = None
-        if self.focus_head is not None and batch.get("focus_xy") is not None:
-            # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres
-            tgt = _tensor(batch["focus_xy"], "focus_xy").to(an.device).reshape(B, 2, 2) / FOCUS_SCALE
-            se = ((self.focus_head(kp).reshape(B, 2, 2) - tgt) ** 2).sum(-1)       # (B, 2)
-            if focus_near > 0:
-                # down-weight points the gripper is at (a readout that tracks the gripper is right
-                # there anyway): weight min(1, distance / focus_near) per point
-                d = (tgt - s_raw[:, None, :2] / FOCUS_SCALE).norm(dim=-1) * FOCUS_SCALE
-                w = (d / focus_near).clamp(max=1.0)
-                aux = (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
-            else:
-                aux = se.mean() / 2
+        aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         if n > 1:  # sample j of observation b sits at row b * n + j
             rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
             ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))
@@ -447,18 +438,43 @@ class Policy(nn.Module):
         k = self.sample_flow_time(B * n, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
         v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra)
-        err = (v - (an - eps)) ** 2
-        if batch.get("action_pad") is not None:
-            w = (~_tensor(batch["action_pad"], "action_pad", torch.bool).to(err.device))[..., None].float()
-            w = w.repeat_interleave(n, dim=0)
-            loss = (err * w).sum() / (w.sum() * self.action_dim).clamp_min(1.0)
-        else:
-            loss = err.mean()
+        loss = self._flow_error(v, an, eps, batch.get("action_pad"), n)
         info = {"loss": float(loss.detach())}
         if aux is not None:
             info["focus_loss"] = float(aux.detach())
             loss = loss + focus_weight * aux
         return loss, info
+
+    def _focus_loss(self, kp, s_raw, focus_xy, focus_near: float, device):
+        """The focus head's auxiliary loss (``None`` without a focus head or ``focus_xy``): half the
+        squared error per point of its (B, 2, 2) prediction from the keypoints ``kp`` against
+        ``focus_xy`` (B, 2, 2) metres, in units of ``FOCUS_SCALE``; a plain mean, or with
+        ``focus_near`` > 0 weighted per point by ``min(1, |point - gripper xy| / focus_near)``
+        (gripper xy = ``s_raw[:, :2]``, the raw state (B, 6))."""
+        if self.focus_head is None or focus_xy is None:
+            return None
+        B = s_raw.shape[0]
+        # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres
+        tgt = _tensor(focus_xy, "focus_xy").to(device).reshape(B, 2, 2) / FOCUS_SCALE
+        se = ((self.focus_head(kp).reshape(B, 2, 2) - tgt) ** 2).sum(-1)       # (B, 2)
+        if focus_near > 0:
+            # down-weight points the gripper is at (a readout that tracks the gripper is right
+            # there anyway): weight min(1, distance / focus_near) per point
+            d = (tgt - s_raw[:, None, :2] / FOCUS_SCALE).norm(dim=-1) * FOCUS_SCALE
+            w = (d / focus_near).clamp(max=1.0)
+            return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
+        return se.mean() / 2
+
+    def _flow_error(self, v, an, eps, action_pad, n: int):
+        """Mean squared error of the velocity ``v`` (B*n, H, A) against the flow target
+        ``an - eps`` over the unpadded steps (``action_pad`` (B, H) bool, True = padding,
+        repeated for the ``n`` noise samples) and all action dims."""
+        err = (v - (an - eps)) ** 2
+        if action_pad is not None:
+            w = (~_tensor(action_pad, "action_pad", torch.bool).to(err.device))[..., None].float()
+            w = w.repeat_interleave(n, dim=0)
+            return (err * w).sum() / (w.sum() * self.action_dim).clamp_min(1.0)
+        return err.mean()
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

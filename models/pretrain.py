@@ -30,7 +30,9 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -106,11 +108,221 @@ def grounding_error(bb: Backbone, heads: PretrainHeads, frames: dict, scale: flo
     return {"eval_mover_cm": float(e[:, 0].mean()), "eval_dest_cm": float(e[:, 1].mean())}
 
 
+class _Frames(NamedTuple):
+    """The checked training frames: ``top``/``wrist`` (N, H, W, 3) uint8, ``focus`` (N, 2, 2)
+    float32 metres, ``grip`` (N, 2) float32 gripper xy or ``None``, ``instr`` N strings."""
+    top: torch.Tensor
+    wrist: torch.Tensor
+    focus: torch.Tensor
+    grip: torch.Tensor | None
+    instr: list
+
+
+def _check_frames(frames: dict, ground_near: float) -> _Frames:
+    """The training arrays of ``frames``, checked; ``grip`` is ``None`` unless
+    ``ground_near > 0`` and ``frames`` has ``state`` (gripper xy first)."""
+    top = torch.as_tensor(np.asarray(frames["top"]))
+    wrist = torch.as_tensor(np.asarray(frames["wrist"]))
+    focus = torch.as_tensor(np.asarray(frames["focus_xy"]), dtype=torch.float32)
+    N = top.shape[0]
+    grip = None
+    if ground_near > 0 and frames.get("state") is not None:
+        grip = torch.as_tensor(np.asarray(frames["state"]), dtype=torch.float32)[:, :2]
+        if grip.shape[0] != N:
+            raise ValueError(f"frames['state'] has {grip.shape[0]} rows for {N} frames")
+    if top.ndim != 4 or top.shape[-1] != 3 or top.dtype != torch.uint8:
+        raise ValueError(f"frames['top'] must be uint8 (N, H, W, 3), got {tuple(top.shape)} {top.dtype}")
+    if wrist.shape != top.shape or focus.shape != (N, 2, 2):
+        raise ValueError(f"frames: wrist {tuple(wrist.shape)} must match top {tuple(top.shape)}, focus_xy must be (N, 2, 2)")
+    if not torch.isfinite(focus).all():
+        raise ValueError("frames['focus_xy'] contains NaN or inf")
+    return _Frames(top, wrist, focus, grip, _frame_instructions(frames, N))
+
+
+def _check_ground_loss(ground_loss: str, half_width, frames: dict):
+    """Check ``ground_loss``; returns the top image's half-width in metres (the argument, else
+    ``frames["half_width"]``; required by the heatmap loss)."""
+    if ground_loss not in ("heatmap", "mse"):
+        raise ValueError(f"ground_loss must be 'heatmap' or 'mse', got {ground_loss!r}")
+    if half_width is None:  # the camera's geometry comes with the frames (sim.collect.pretraining_frames)
+        half_width = frames.get("half_width")
+    if ground_loss == "heatmap" and not (isinstance(half_width, (int, float)) and half_width > 0):
+        raise ValueError("the heatmap grounding loss needs the top image's half-width in metres at table height: "
+                         "pass half_width= or frames['half_width'] (sim.scene.TOP_HALF_WIDTH for the sim's camera)")
+    return half_width
+
+
+def _training_backbone(backbone: Backbone | None, frame_hw: tuple, backbone_kwargs: dict) -> Backbone:
+    """``backbone`` (default ``Backbone(**backbone_kwargs)`` at the frames' height) in train
+    mode, checked against the frames' ``(H, W)``."""
+    if backbone is None:
+        backbone_kwargs.setdefault("image_size", frame_hw[0])
+        backbone = Backbone(**backbone_kwargs)
+    bb = backbone.train()
+    if frame_hw[0] != bb.image_size:
+        raise ValueError(f"frames are {frame_hw[0]}x{frame_hw[1]}, the backbone expects {bb.image_size}x{bb.image_size}")
+    return bb
+
+
+def _optimizer(bb: Backbone, heads: PretrainHeads, lr: float, steps: int):
+    """``(params, opt, sched)``: the backbone's and the heads' parameters, AdamW (weight decay
+    0.05) on them and its schedule: 50 linear warm-up steps times a cosine decay over ``steps``."""
+    params = list(bb.parameters()) + list(heads.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.05)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1))))
+    return params, opt, sched
+
+
+def _focus_scale(focus) -> float:
+    """The largest |focus point| (metres, at least 1e-6) of ``focus`` (N, 2, 2): the output
+    unit of the ``"mse"`` grounding loss."""
+    return float(focus.reshape(-1, 2).norm(dim=1).max().clamp_min(1e-6))
+
+
+def _sample_batch(top, wrist, focus, batch: int, u: int, n: int, mask_ratio: float, g: torch.Generator):
+    """One random batch (draws from ``g`` in this order: frame indices, rotations, patch mask).
+
+    Returns ``idx`` (B,), the top images ``x`` (B, 3, H, W) in [0, 1] rotated by a random
+    element of C_u (inscribed-disk mask), the wrist images ``w`` (B, 3, H, W), ``fxy`` (B, 2, 2)
+    the focus points in metres rotated with them (rho_1), the reconstruction count ``r`` and
+    ``pm`` (2r, n*n) bool, the masked patches of the first ``r`` top and wrist images."""
+    idx = torch.randint(0, top.shape[0], (batch,), generator=g)
+    x = top[idx].permute(0, 3, 1, 2).float() / 255.0
+    w = wrist[idx].permute(0, 3, 1, 2).float() / 255.0
+    h = torch.randint(0, u, (batch,), generator=g)
+    x = rotate_all(x, u, mask=True)[torch.arange(batch), h]  # random C_u rotation, disk-masked
+    th = 2 * math.pi * h.float() / u
+    R = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
+    fxy = torch.einsum("bij,bkj->bki", R, focus[idx])  # (B, 2, 2) metres, rotated
+    r = max(1, batch // 2)  # reconstruction on half of the batch (top and wrist), grounding on all
+    pm = torch.rand(2 * r, n * n, generator=g) < mask_ratio
+    return idx, x, w, fxy, r, pm
+
+
+def _forward(bb: Backbone, heads: PretrainHeads, x, w, instr: list, r: int, pm, bf16: bool, affine: bool):
+    """Both objectives' outputs on one batch of ``B`` frames.
+
+    The ViT sees ``[x[:r], w[:r]]`` with the patches of ``pm`` (2r, N) masked, then the clean
+    ``x`` and ``w`` (B, 3, H, W).  Returns ``rec`` (2r, N, 3*p*p) reconstructed patch pixels and
+    the grounding head's ``pred`` (B, 2, 2) and ``logits`` (B, N, 2) on the fused top tokens."""
+    batch, n = x.shape[0], bb.grid
+    imgs = torch.cat([x[:r], w[:r], x, w])
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        tok = bb.vit(imgs, patch_mask=torch.cat([pm, torch.zeros(2 * batch, n * n, dtype=torch.bool)]))
+        rec = heads.recon(tok[:2 * r]).float()
+        clean_top, clean_w = tok[2 * r:2 * r + batch], tok[2 * r + batch:]
+        wt = F.adaptive_avg_pool2d(clean_w.transpose(1, 2).reshape(batch, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
+        ids, lm = bb.encode_text(instr)
+        fused = bb.fuse(bb.in_proj(clean_top), wt, ids, lm)
+        pred, logits = heads.grounding(fused[:, :n * n], affine=affine)
+        pred, logits = pred.float(), logits.float()
+    return rec, pred, logits
+
+
+def _point_weights(focus_b, grip_b, ground_near: float):
+    """(B, 2) weights of the grounding points, ``min(1, |point - gripper xy| / ground_near)``,
+    from the unrotated ``focus_b`` (B, 2, 2) and ``grip_b`` (B, 2); ``None`` (unweighted) when
+    there is no gripper xy."""
+    if grip_b is None:
+        return None
+    return ((focus_b - grip_b[:, None]).norm(dim=-1) / ground_near).clamp(max=1.0)  # (B, 2)
+
+
+def _grounding_losses(pred, logits, fxy, centers, n: int, wts, heatmap: bool):
+    """``(g_loss, g_total)``: the weighted squared error of ``pred`` (B, 2, 2) against ``fxy``
+    (B, 2, 2, output units) and, with ``heatmap``, that plus the weighted cross-entropy of the
+    per-point softmax of ``logits`` (B, N, 2) against a Gaussian (sigma = half a patch) around
+    ``fxy`` over the patch ``centers`` (N, 2)."""
+    per_point = ((pred - fxy) ** 2).mean(-1)  # (B, 2)
+    if heatmap:  # soft targets over the patch centres, sigma = half a patch
+        d2 = ((centers[None, :, None] - fxy[:, None]) ** 2).sum(-1)  # (B, N, 2)
+        target = torch.softmax(-d2 / (2 * (1.0 / n) ** 2), dim=1)
+        ce = -(target * logits.log_softmax(dim=1)).sum(1)  # (B, 2)
+    wts = wts if wts is not None else torch.ones_like(per_point)
+    wsum = wts.sum().clamp_min(1e-6)
+    g_loss = (per_point * wts).sum() / wsum
+    return g_loss, g_loss + ((ce * wts).sum() / wsum if heatmap else 0.0)
+
+
+def _batch_losses(bb: Backbone, heads: PretrainHeads, data: _Frames, batch: int, group_order: int,
+                  mask_ratio: float, scale: float, ground_near: float, heatmap: bool, bf16: bool,
+                  g: torch.Generator):
+    """Draw one batch from ``data`` (with ``g``) and return ``(rec_loss, g_loss, g_total)``:
+    the masked-patch reconstruction MSE, the grounding squared error (output units: ``scale``
+    metres) and that plus the heatmap cross-entropy when ``heatmap``."""
+    n, p = bb.grid, bb.image_size // bb.grid
+    idx, x, w, fxy, r, pm = _sample_batch(data.top, data.wrist, data.focus, batch, group_order, n, mask_ratio, g)
+    fxy = fxy / scale
+    rec, pred, logits = _forward(bb, heads, x, w, [data.instr[i] for i in idx.tolist()], r, pm, bf16, not heatmap)
+    rec_loss = ((rec - _patchify(torch.cat([x[:r], w[:r]]), p)) ** 2).mean(-1)[pm].mean()
+    wts = _point_weights(data.focus[idx], None if data.grip is None else data.grip[idx], ground_near)
+    g_loss, g_total = _grounding_losses(pred, logits, fxy, heads.centers, n, wts, heatmap)
+    return rec_loss, g_loss, g_total
+
+
+def _step(opt, sched, params: list, loss) -> None:
+    """One optimiser step on ``loss`` (gradient norm clipped at 1) and one schedule step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    opt.step()
+    sched.step()
+
+
+def _log_row(step: int, run: dict, scale: float, t0: float, bb: Backbone, heads: PretrainHeads,
+             eval_frames: dict | None, affine: bool) -> dict:
+    """The log row after ``step`` steps: the mean losses since the last row (``run``), the
+    grounding RMSE in metres (``scale`` metres per output unit), the elapsed time and, with
+    ``eval_frames``, the held-out grounding error (the backbone is left in train mode)."""
+    row = {"step": step, "rec": run["rec"] / run["n"], "ground": run["ground"] / run["n"],
+           "ground_rmse_m": math.sqrt(run["ground"] / run["n"]) * scale, "time_s": time.time() - t0}
+    if eval_frames is not None:
+        row.update(grounding_error(bb, heads, eval_frames, scale, affine=affine))
+        bb.train()
+    return row
+
+
+def _report(row: dict, log, bar) -> None:
+    """Send a log row to ``log`` (one JSON line, floats rounded) and the bar's postfix."""
+    if log:
+        log(json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in row.items()}))
+    bar.set_postfix(rec=f"{row['rec']:.4f}", ground=f"{row['ground']:.4f}")
+
+
+class _NoBar:
+    """Stands in for the progress bar when there is none: every call does nothing."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix(self, **kw) -> None:
+        pass
+
+
+def _progress_bar(total: int, enabled: bool, desc: str):
+    """A tqdm bar on stderr (a :class:`_NoBar` when disabled or tqdm is not installed)."""
+    if not enabled:
+        return _NoBar()
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm comes with the app extra
+        return _NoBar()
+    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr)
+
+
+def _close_bar(bar, summary: str) -> None:
+    """Close a real ``bar`` and print the one-line ``summary`` under it."""
+    if not isinstance(bar, _NoBar):
+        bar.close()
+        print(summary, file=sys.stderr)
+
+
 def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int = 32, lr: float = 1e-3,
                       mask_ratio: float = 0.5, group_order: int = 8, backbone: Backbone | None = None,
                       log_every: int = 50, log=print, ground_weight: float = 1.0, bf16: bool = False,
                       ground_near: float = 0.05, ground_loss: str = "heatmap", half_width: float | None = None,
-                      eval_frames: dict | None = None, **backbone_kwargs):
+                      eval_frames: dict | None = None, progress: bool = True, **backbone_kwargs):
     """Pretrain a :class:`Backbone` on simulator frames and return it (unfrozen; the caller saves).
 
     Args:
@@ -140,103 +352,29 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
         eval_frames: optional held-out frames (same layout); at every log row the grounding head
             is evaluated on them (unrotated) and ``eval_mover_cm`` / ``eval_dest_cm`` (mean
             distance of the predicted points from the true ones) are logged.
+        progress: a tqdm bar over the steps on stderr, and a one-line summary there at the end.
     Returns:
         the trained Backbone; ``backbone.pretrain_log`` holds the loss curve (list of dicts).
     """
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    top = torch.as_tensor(np.asarray(frames["top"]))
-    wrist = torch.as_tensor(np.asarray(frames["wrist"]))
-    focus = torch.as_tensor(np.asarray(frames["focus_xy"]), dtype=torch.float32)
-    N = top.shape[0]
-    grip = None
-    if ground_near > 0 and frames.get("state") is not None:
-        grip = torch.as_tensor(np.asarray(frames["state"]), dtype=torch.float32)[:, :2]
-        if grip.shape[0] != N:
-            raise ValueError(f"frames['state'] has {grip.shape[0]} rows for {N} frames")
-    if top.ndim != 4 or top.shape[-1] != 3 or top.dtype != torch.uint8:
-        raise ValueError(f"frames['top'] must be uint8 (N, H, W, 3), got {tuple(top.shape)} {top.dtype}")
-    if wrist.shape != top.shape or focus.shape != (N, 2, 2):
-        raise ValueError(f"frames: wrist {tuple(wrist.shape)} must match top {tuple(top.shape)}, focus_xy must be (N, 2, 2)")
-    if not torch.isfinite(focus).all():
-        raise ValueError("frames['focus_xy'] contains NaN or inf")
-    instr = _frame_instructions(frames, N)
-    if ground_loss not in ("heatmap", "mse"):
-        raise ValueError(f"ground_loss must be 'heatmap' or 'mse', got {ground_loss!r}")
-    if half_width is None:  # the camera's geometry comes with the frames (sim.collect.pretraining_frames)
-        half_width = frames.get("half_width")
-    if ground_loss == "heatmap" and not (isinstance(half_width, (int, float)) and half_width > 0):
-        raise ValueError("the heatmap grounding loss needs the top image's half-width in metres at table height: "
-                         "pass half_width= or frames['half_width'] (sim.scene.TOP_HALF_WIDTH for the sim's camera)")
-    if backbone is None:
-        backbone_kwargs.setdefault("image_size", top.shape[1])
-        backbone = Backbone(**backbone_kwargs)
-    bb = backbone.train()
-    if top.shape[1] != bb.image_size:
-        raise ValueError(f"frames are {top.shape[1]}x{top.shape[2]}, the backbone expects {bb.image_size}x{bb.image_size}")
-    p = bb.image_size // bb.grid
-    heads = PretrainHeads(bb, p)
-    focus_scale = float(focus.reshape(-1, 2).norm(dim=1).max().clamp_min(1e-6))
-    params = list(bb.parameters()) + list(heads.parameters())
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.05)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1))))
-    u, n = group_order, bb.grid
-    curve, t0, run = [], time.time(), {"rec": 0.0, "ground": 0.0, "n": 0}
+    data = _check_frames(frames, ground_near)
+    half_width, heatmap = _check_ground_loss(ground_loss, half_width, frames), ground_loss == "heatmap"
+    bb = _training_backbone(backbone, (data.top.shape[1], data.top.shape[2]), backbone_kwargs)
+    heads = PretrainHeads(bb, bb.image_size // bb.grid)
+    scale = half_width if heatmap else _focus_scale(data.focus)  # metres per grounding output unit
+    params, opt, sched = _optimizer(bb, heads, lr, steps)
+    curve, t0, run, bar = [], time.time(), {"rec": 0.0, "ground": 0.0, "n": 0}, _progress_bar(steps, progress, "pretrain")
     for step in range(steps):
-        idx = torch.randint(0, N, (batch,), generator=g)
-        x = top[idx].permute(0, 3, 1, 2).float() / 255.0
-        w = wrist[idx].permute(0, 3, 1, 2).float() / 255.0
-        h = torch.randint(0, u, (batch,), generator=g)
-        x = rotate_all(x, u, mask=True)[torch.arange(batch), h]  # random C_u rotation, disk-masked
-        th = 2 * math.pi * h.float() / u
-        R = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
-        fxy = torch.einsum("bij,bkj->bki", R, focus[idx])  # (B, 2, 2) metres, rotated
-        fxy = fxy / (half_width if ground_loss == "heatmap" else focus_scale)
-        r = max(1, batch // 2)  # reconstruction on half of the batch (top and wrist), grounding on all
-        pm = torch.rand(2 * r, n * n, generator=g) < mask_ratio
-        imgs = torch.cat([x[:r], w[:r], x, w])
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            tok = bb.vit(imgs, patch_mask=torch.cat([pm, torch.zeros(2 * batch, n * n, dtype=torch.bool)]))
-            rec = heads.recon(tok[:2 * r]).float()
-            clean_top, clean_w = tok[2 * r:2 * r + batch], tok[2 * r + batch:]
-            wt = F.adaptive_avg_pool2d(clean_w.transpose(1, 2).reshape(batch, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
-            ids, lm = bb.encode_text([instr[i] for i in idx.tolist()])
-            fused = bb.fuse(bb.in_proj(clean_top), wt, ids, lm)
-            pred, logits = heads.grounding(fused[:, :n * n], affine=ground_loss == "mse")
-            pred, logits = pred.float(), logits.float()
-        target = _patchify(torch.cat([x[:r], w[:r]]), p)
-        rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
-        per_point = ((pred - fxy) ** 2).mean(-1)  # (B, 2)
-        if ground_loss == "heatmap":  # soft targets over the patch centres, sigma = half a patch
-            d2 = ((heads.centers[None, :, None] - fxy[:, None]) ** 2).sum(-1)  # (B, N, 2)
-            target = torch.softmax(-d2 / (2 * (1.0 / n) ** 2), dim=1)
-            ce = -(target * logits.log_softmax(dim=1)).sum(1)  # (B, 2)
-        if grip is not None:  # down-weight points at the gripper (see ground_near)
-            wts = ((focus[idx] - grip[idx][:, None]).norm(dim=-1) / ground_near).clamp(max=1.0)  # (B, 2)
-        else:
-            wts = torch.ones_like(per_point)
-        wsum = wts.sum().clamp_min(1e-6)
-        g_loss = (per_point * wts).sum() / wsum
-        g_total = g_loss + ((ce * wts).sum() / wsum if ground_loss == "heatmap" else 0.0)
-        loss = rec_loss + ground_weight * g_total
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
+        rec_loss, g_loss, g_total = _batch_losses(bb, heads, data, batch, group_order, mask_ratio, scale,
+                                                  ground_near, heatmap, bf16, g)
+        _step(opt, sched, params, rec_loss + ground_weight * g_total)
         run["rec"] += float(rec_loss.detach()); run["ground"] += float(g_loss.detach()); run["n"] += 1
         if (step + 1) % log_every == 0 or step == steps - 1:
-            scale = half_width if ground_loss == "heatmap" else focus_scale
-            row = {"step": step + 1, "rec": run["rec"] / run["n"], "ground": run["ground"] / run["n"],
-                   "ground_rmse_m": math.sqrt(run["ground"] / run["n"]) * scale, "time_s": time.time() - t0}
-            if eval_frames is not None:
-                row.update(grounding_error(bb, heads, eval_frames, scale, affine=ground_loss == "mse"))
-                bb.train()
-            curve.append(row)
-            if log:
-                log(json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in row.items()}))
+            curve.append(_log_row(step + 1, run, scale, t0, bb, heads, eval_frames, not heatmap))
+            _report(curve[-1], log, bar)
             run = {"rec": 0.0, "ground": 0.0, "n": 0}
-    bb.eval()
+        bar.update(1)
+    _close_bar(bar, f"pretrained {steps} steps in {time.time() - t0:.1f} s")
     bb.pretrain_log = curve
-    return bb
+    return bb.eval()

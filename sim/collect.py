@@ -147,6 +147,83 @@ def _run(seed):
 # ----------------------------------------------------------------------------- collection
 
 
+def _progress_bar(total: int, desc: str, enabled: bool = True, **kw):
+    """A tqdm bar on stderr (``None`` when disabled or tqdm is not installed)."""
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm comes with the app extra
+        return None
+    return tqdm(total=total, desc=desc, file=sys.stderr, **kw)
+
+
+def _finish_collection(pool, ok: bool, bar, writer) -> None:
+    """Shut the workers down (``terminate`` unless ``ok``), close this process's env and the bar;
+    after a failure, flush the finished episodes (an error of this flush is only printed, so it
+    never hides the one that is propagating)."""
+    if pool is not None:
+        if ok:
+            pool.close()
+        else:
+            pool.terminate()
+        pool.join()
+    _close_env()
+    if bar is not None:
+        bar.close()
+    if not ok and not writer.write_failed:
+        # interrupted (Ctrl-C, a failing episode): keep the finished episodes, but never
+        # let an error of this flush hide the one that is propagating
+        try:
+            writer.flush()
+        except Exception as e:  # pragma: no cover
+            print(f"sim.collect: could not save the buffered episodes: {e}", file=sys.stderr)
+
+
+def _collect_seeds(writer, todo: list, workers: int, task: str, control: str, image_size: int,
+                   env_kwargs: dict, progress: bool) -> int:
+    """Run the expert on the seeds ``todo`` (in this process when ``workers == 1`` or there is
+    at most one seed, else in a spawn pool) and add every episode to ``writer``; returns the
+    number of env steps taken."""
+    steps = succ = fail = 0
+    bar = _progress_bar(len(todo), f"collect {task}", progress)
+    pool = None
+    ok = False
+    try:
+        if workers == 1 or len(todo) <= 1:
+            _init(task, control, image_size, env_kwargs)
+            it = map(_run, todo)
+        else:
+            pool = mp.get_context("spawn").Pool(workers, initializer=_init,
+                                                initargs=(task, control, image_size, env_kwargs))
+            it = pool.imap(_run, todo, chunksize=1)
+        for ep in it:
+            writer.add(ep)
+            steps += ep["length"]
+            succ += ep["success"]
+            fail += not ep["success"]
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(success=f"{succ}/{succ + fail}")
+        ok = True
+    finally:
+        _finish_collection(pool, ok, bar, writer)
+    return steps
+
+
+def _collect_summary(idx: dict, task: str, new_episodes: int, steps: int, dt: float, control: str,
+                     image_size: int, out, leftovers: list) -> dict:
+    """The summary dict of :func:`collect` from the dataset index ``idx`` after the run."""
+    n_total = len(idx["episodes"]) + len(idx["failed_seeds"])
+    return {"task": task, "episodes": n_total, "new_episodes": new_episodes,
+            "demos": len(idx["episodes"]), "failures": len(idx["failed_seeds"]),
+            "success_rate": (len(idx["episodes"]) / n_total) if n_total else 0.0,
+            "steps": steps, "seconds": round(dt, 3),
+            "steps_per_second": round(steps / dt, 1) if dt > 0 else 0.0,
+            "control": control, "image_size": image_size, "out": str(out),
+            "leftover_files": leftovers}
+
+
 def collect(task, episodes, out, control="relative", image_size=64, workers=None,
             seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None) -> dict:
     """Collect demos into ``out``; returns the summary dict (see module docstring).
@@ -173,67 +250,52 @@ def collect(task, episodes, out, control="relative", image_size=64, workers=None
         todo = [s for s in range(seed_start, seed_start + episodes) if s not in done]
         workers = workers or max(1, min(len(os.sched_getaffinity(0)), 8))
         t0 = time.time()
-        steps = succ = fail = 0
-        bar = pool = None
-        if progress:
-            try:
-                from tqdm import tqdm
-                bar = tqdm(total=len(todo), desc=f"collect {spec.name}", file=sys.stderr)
-            except ImportError:  # pragma: no cover
-                bar = None
-        ok = False
-        try:
-            if workers == 1 or len(todo) <= 1:
-                _init(spec.name, control, image_size, env_kwargs)
-                it = map(_run, todo)
-            else:
-                pool = mp.get_context("spawn").Pool(workers, initializer=_init,
-                                                    initargs=(spec.name, control, image_size, env_kwargs))
-                it = pool.imap(_run, todo, chunksize=1)
-            for ep in it:
-                writer.add(ep)
-                steps += ep["length"]
-                succ += ep["success"]
-                fail += not ep["success"]
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(success=f"{succ}/{succ + fail}")
-            ok = True
-        finally:
-            if pool is not None:
-                if ok:
-                    pool.close()
-                else:
-                    pool.terminate()
-                pool.join()
-            _close_env()
-            if bar is not None:
-                bar.close()
-            if not ok and not writer.write_failed:
-                # interrupted (Ctrl-C, a failing episode): keep the finished episodes, but never
-                # let an error of this flush hide the one that is propagating
-                try:
-                    writer.flush()
-                except Exception as e:  # pragma: no cover
-                    print(f"sim.collect: could not save the buffered episodes: {e}", file=sys.stderr)
+        steps = _collect_seeds(writer, todo, workers, spec.name, control, image_size, env_kwargs, progress)
         writer.flush()
         leftovers = writer.leftover_files()
     finally:
         writer.close()
-    dt = time.time() - t0
-    idx = writer.index
-    n_total = len(idx["episodes"]) + len(idx["failed_seeds"])
-    return {"task": spec.name, "episodes": n_total, "new_episodes": len(todo),
-            "demos": len(idx["episodes"]), "failures": len(idx["failed_seeds"]),
-            "success_rate": (len(idx["episodes"]) / n_total) if n_total else 0.0,
-            "steps": steps, "seconds": round(dt, 3),
-            "steps_per_second": round(steps / dt, 1) if dt > 0 else 0.0,
-            "control": control, "image_size": image_size, "out": str(out),
-            "leftover_files": leftovers}
+    return _collect_summary(writer.index, spec.name, len(todo), steps, time.time() - t0, control, image_size,
+                            out, leftovers)
+
+
+def _check_heights(heights) -> tuple:
+    """``(lo, hi)`` metres of the gripper heights of :func:`scene_frames`, checked against the
+    gripper's range ``[sim.scene.Z_MIN, sim.scene.Z_MAX]``."""
+    from . import scene as S
+    try:
+        h_lo, h_hi = heights
+    except (TypeError, ValueError):
+        raise ValueError(f"heights must be two numbers (lo, hi) in metres, got {heights!r}") from None
+    if not (_is_real(h_lo) and _is_real(h_hi) and S.Z_MIN <= h_lo <= h_hi <= S.Z_MAX):
+        raise ValueError(f"heights must be (lo, hi) with {S.Z_MIN} <= lo <= hi <= {S.Z_MAX} m "
+                         f"(the gripper's range), got {heights!r}")
+    return h_lo, h_hi
+
+
+def _render_scenes(env, seeds, rng, h_lo: float, h_hi: float, bar) -> dict:
+    """Reset ``env`` to each seed and render it with the gripper at a random point of the
+    sector's part of the workspace disk (uniform in area) at a random height in [h_lo, h_hi];
+    returns lists per key: ``top``/``wrist`` (H, W, 3), ``state`` (6,), ``focus_xy`` (2, 2),
+    ``instruction``."""
+    from . import scene as S
+    out = {k: [] for k in ("top", "wrist", "state", "focus_xy", "instruction")}
+    for s in seeds:
+        env.reset(seed=s)
+        r = S.WORKSPACE_RADIUS * math.sqrt(rng.uniform())
+        a = rng.uniform(*env.sector)
+        z = rng.uniform(h_lo, h_hi)
+        obs = env.place_gripper([r * math.cos(a), r * math.sin(a), z])
+        for k in ("top", "wrist", "state", "instruction"):
+            out[k].append(obs[k])
+        out["focus_xy"].append(env.focus_xy())
+        if bar is not None:
+            bar.update(1)
+    return out
 
 
 def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, heights=(0.06, 0.20),
-                 seed=0) -> dict:
+                 seed=0, progress: bool = True) -> dict:
     """Single-frame scenes for backbone pretraining: reset ``n`` scenes and render them with the
     gripper at a random point of the workspace disk and a random height in ``heights``.
 
@@ -243,44 +305,34 @@ def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, he
     ``sim.EVAL_SEED_BASE``; keep them disjoint from the demonstrations').  ``env_kwargs`` (e.g.
     a narrow ``sector``) go to ``TabletopEnv``; the gripper xy is drawn uniformly in the
     sector's part of the workspace disk.  ``heights`` (metres) must lie in the gripper's range
-    ``[sim.scene.Z_MIN, sim.scene.Z_MAX]``.
+    ``[sim.scene.Z_MIN, sim.scene.Z_MAX]``.  ``progress``: a tqdm bar over the scenes on stderr
+    and a one-line summary there at the end.
 
     Returns the layout of ``DemoDataset.frames()`` that :func:`models.pretrain.pretrain_backbone`
     reads: ``top``/``wrist`` (n, H, W, 3) uint8, ``state`` (n, 6) float32, ``focus_xy``
     (n, 2, 2) float32 (rows rho_1), ``instruction`` (n strings).
     """
     import numpy as np
-    from . import scene as S
     from .env import EVAL_SEED_BASE, TabletopEnv
     if not _is_int(n) or n < 1:
         raise ValueError(f"n must be an integer >= 1, got {n!r}")
     if not _is_int(seed_start) or seed_start < 0 or seed_start + n > EVAL_SEED_BASE:
         raise ValueError(f"scene seeds must lie in [0, {EVAL_SEED_BASE}); got seed_start={seed_start!r}, n={n}")
     _int_arg("image_size", "image_size", image_size, MIN_IMAGE_SIZE, MAX_IMAGE_SIZE)
-    try:
-        h_lo, h_hi = heights
-    except (TypeError, ValueError):
-        raise ValueError(f"heights must be two numbers (lo, hi) in metres, got {heights!r}") from None
-    if not (_is_real(h_lo) and _is_real(h_hi) and S.Z_MIN <= h_lo <= h_hi <= S.Z_MAX):
-        raise ValueError(f"heights must be (lo, hi) with {S.Z_MIN} <= lo <= hi <= {S.Z_MAX} m "
-                         f"(the gripper's range), got {heights!r}")
+    h_lo, h_hi = _check_heights(heights)
     kw = check_env_kwargs(env_kwargs)
     kw["start_radius"] = 0.0
     env = TabletopEnv(task, image_size=image_size, **kw)
     rng = np.random.default_rng(seed)
-    out = {k: [] for k in ("top", "wrist", "state", "focus_xy", "instruction")}
+    t0, bar = time.time(), _progress_bar(n, f"render {env.task}", progress, unit="scene")
     try:
-        for s in range(seed_start, seed_start + n):
-            env.reset(seed=s)
-            r = S.WORKSPACE_RADIUS * math.sqrt(rng.uniform())
-            a = rng.uniform(*env.sector)
-            z = rng.uniform(h_lo, h_hi)
-            obs = env.place_gripper([r * math.cos(a), r * math.sin(a), z])
-            for k in ("top", "wrist", "state", "instruction"):
-                out[k].append(obs[k])
-            out["focus_xy"].append(env.focus_xy())
+        out = _render_scenes(env, range(seed_start, seed_start + n), rng, h_lo, h_hi, bar)
     finally:
         env.close()
+        if bar is not None:
+            bar.close()
+    if bar is not None:
+        print(f"rendered {n} scenes in {time.time() - t0:.1f} s", file=sys.stderr)
     res = {k: np.stack(v) for k, v in out.items() if k != "instruction"}
     res["instruction"] = out["instruction"]
     return res

@@ -469,6 +469,72 @@ class DemoWriter:
         self._buf, self._failed = [], []
 
 
+def _check_dataset_args(root, horizon, control, data_fraction, obs_window) -> list:
+    """Check the arguments of :class:`DemoDataset`; returns the list of dataset directories."""
+    if control not in ("relative", "absolute"):
+        raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
+    if not (isinstance(data_fraction, numbers.Real) and not isinstance(data_fraction, bool)
+            and 0.0 < data_fraction <= 1.0):
+        raise ValueError(f"data_fraction must be a number in (0, 1], got {data_fraction!r}")
+    for name, v in (("horizon", horizon), ("obs_window", obs_window)):
+        if not _is_int(v) or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    roots = [root] if isinstance(root, (str, os.PathLike)) else list(root)
+    if not roots:
+        raise ValueError("root: give at least one dataset directory")
+    return roots
+
+
+def _check_image_size(first, idx: dict, r):
+    """``first`` = (image_size, directory) of the first dataset read (``None`` before it);
+    refuses a directory ``r`` (index ``idx``) of another image size.  Returns the new ``first``."""
+    if first is None:
+        return (idx["image_size"], r)
+    if idx["image_size"] != first[0]:
+        raise DatasetError(f"datasets of different image sizes cannot be read together: "
+                           f"{Path(first[1]) / INDEX} has image_size={first[0]}, "
+                           f"{Path(r) / INDEX} has image_size={idx['image_size']}")
+    return first
+
+
+def _read_kept_episodes(r, idx: dict, data_fraction: float, verify: bool):
+    """The first ``ceil(data_fraction * E)`` episodes of directory ``r`` by seed (index
+    entries) and ``{shard file: checked shard arrays}`` of the shards holding them."""
+    eps = sorted(idx["episodes"], key=lambda e: e["seed"])
+    keep = eps[:max(1, math.ceil(data_fraction * len(eps)))] if eps else []
+    keep_ids = {e["id"] for e in keep}
+    by_shard = {}
+    for s in idx["shards"]:
+        if keep_ids.intersection(s["episodes"]):
+            p = Path(r) / s["file"]
+            sh = read_shard(p, s["sha256"], verify=verify)
+            _check_shard_arrays(p, sh, idx["image_size"])
+            by_shard[s["file"]] = sh
+    return keep, by_shard
+
+
+def _episode_rows(r, e: dict, sh: dict) -> np.ndarray:
+    """The row indices of episode ``e`` (index entry) in its shard arrays ``sh``, checked
+    against the index's length and for steps stored in order."""
+    sel = np.nonzero(sh["episode"] == e["id"])[0]
+    if len(sel) != e["length"]:
+        raise DatasetError(f"{Path(r) / e['shard']}: episode {e['id']} has "
+                           f"{len(sel)} steps, index says {e['length']}")
+    if not np.array_equal(sh["step"][sel], np.arange(len(sel))):
+        raise DatasetError(f"{Path(r) / e['shard']}: the steps of episode {e['id']} are "
+                           f"not stored in order 0..{len(sel) - 1}")
+    return sel
+
+
+def _pad_object_slots(cols: dict) -> None:
+    """Pad the per-episode ``object_pos`` (T, K, 3) / ``object_yaw`` (T, K) arrays in ``cols``
+    to the largest object count K across tasks with NaN, in place."""
+    kmax = max(c.shape[1] for c in cols["object_pos"])
+    for k in ("object_pos", "object_yaw"):   # pad object slots across tasks with NaN
+        cols[k] = [np.concatenate([c, np.full((c.shape[0], kmax - c.shape[1]) + c.shape[2:],
+                                              np.nan, c.dtype)], axis=1) for c in cols[k]]
+
+
 class DemoDataset:
     """Training samples from one or more dataset directories.
 
@@ -497,17 +563,7 @@ class DemoDataset:
 
     def __init__(self, root, horizon: int = 16, control: str = "relative",
                  data_fraction: float = 1.0, obs_window: int = 1, verify: bool = True):
-        if control not in ("relative", "absolute"):
-            raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
-        if not (isinstance(data_fraction, numbers.Real) and not isinstance(data_fraction, bool)
-                and 0.0 < data_fraction <= 1.0):
-            raise ValueError(f"data_fraction must be a number in (0, 1], got {data_fraction!r}")
-        for name, v in (("horizon", horizon), ("obs_window", obs_window)):
-            if not _is_int(v) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        roots = [root] if isinstance(root, (str, os.PathLike)) else list(root)
-        if not roots:
-            raise ValueError("root: give at least one dataset directory")
+        roots = _check_dataset_args(root, horizon, control, data_fraction, obs_window)
         self.horizon, self.control, self.obs_window = int(horizon), control, int(obs_window)
         cols = {k: [] for k in STEP_KEYS}
         starts, lengths, instr, tasks, seeds = [], [], [], [], []
@@ -517,41 +573,18 @@ class DemoDataset:
         for r in roots:
             idx = read_index(r)
             self.indexes.append(idx)
-            if image_size is None:
-                image_size = (idx["image_size"], r)
-            elif idx["image_size"] != image_size[0]:
-                raise DatasetError(f"datasets of different image sizes cannot be read together: "
-                                   f"{Path(image_size[1]) / INDEX} has image_size={image_size[0]}, "
-                                   f"{Path(r) / INDEX} has image_size={idx['image_size']}")
-            eps = sorted(idx["episodes"], key=lambda e: e["seed"])
-            keep = eps[:max(1, math.ceil(data_fraction * len(eps)))] if eps else []
-            keep_ids = {e["id"] for e in keep}
-            by_shard = {}
-            for s in idx["shards"]:
-                if keep_ids.intersection(s["episodes"]):
-                    p = Path(r) / s["file"]
-                    sh = read_shard(p, s["sha256"], verify=verify)
-                    _check_shard_arrays(p, sh, idx["image_size"])
-                    by_shard[s["file"]] = sh
+            image_size = _check_image_size(image_size, idx, r)
+            keep, by_shard = _read_kept_episodes(r, idx, data_fraction, verify)
             for e in keep:
                 sh = by_shard[e["shard"]]
-                sel = np.nonzero(sh["episode"] == e["id"])[0]
-                if len(sel) != e["length"]:
-                    raise DatasetError(f"{Path(r) / e['shard']}: episode {e['id']} has "
-                                       f"{len(sel)} steps, index says {e['length']}")
-                if not np.array_equal(sh["step"][sel], np.arange(len(sel))):
-                    raise DatasetError(f"{Path(r) / e['shard']}: the steps of episode {e['id']} are "
-                                       f"not stored in order 0..{len(sel) - 1}")
+                sel = _episode_rows(r, e, sh)
                 for k in STEP_KEYS:
                     cols[k].append(sh[k][sel])
                 starts.append(n); lengths.append(e["length"]); n += e["length"]
                 instr.append(e["instruction"]); tasks.append(idx["task"]); seeds.append(e["seed"])
         if n == 0:
             raise DatasetError(f"no episodes found in {roots}")
-        kmax = max(c.shape[1] for c in cols["object_pos"])
-        for k in ("object_pos", "object_yaw"):   # pad object slots across tasks with NaN
-            cols[k] = [np.concatenate([c, np.full((c.shape[0], kmax - c.shape[1]) + c.shape[2:],
-                                                  np.nan, c.dtype)], axis=1) for c in cols[k]]
+        _pad_object_slots(cols)
         for k in STEP_KEYS:
             setattr(self, k, np.concatenate(cols[k]))
         self.actions = self.actions_relative if control == "relative" else self.actions_absolute

@@ -240,6 +240,21 @@ class TabletopEnv(gym.Env):
         self.model = mujoco.MjModel.from_xml_string(S.build_xml(list(self.spec_task.kinds)))
         self.data = mujoco.MjData(self.model)
         self._renderer = None
+        self._index_model()
+        self._make_spaces()
+        K = len(self.spec_task.kinds)
+        self._target = np.array([0.0, 0.0, 0.2, 0.0])   # x, y, z, yaw of the mocap target
+        self._grip = -1.0
+        self._steps = 0
+        self._seed = None
+        self._rotation = 0.0
+        self._colors = ("",) * K
+        self._instruction = ""
+        self._physics_error = False
+        self._last_exec = (np.zeros(5, np.float32), np.zeros(6, np.float32))
+
+    def _index_model(self) -> None:
+        """Look up the ids and qpos/qvel addresses of the objects, the gripper and its fingers."""
         K = len(self.spec_task.kinds)
         self._obj_body = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"obj{i}")
                           for i in range(K)]
@@ -259,6 +274,8 @@ class TabletopEnv(gym.Env):
             [self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)]
              for n in ("finger_l", "finger_r")])
 
+    def _make_spaces(self) -> None:
+        """The observation space (images, state, instruction) and the action box of ``control``."""
         n = self.image_size
         self.observation_space = spaces.Dict({
             "top": spaces.Box(0, 255, (n, n, 3), np.uint8),
@@ -269,7 +286,7 @@ class TabletopEnv(gym.Env):
             "instruction": spaces.Text(max_length=INSTRUCTION_MAX_LEN, min_length=1,
                                        charset=INSTRUCTION_CHARSET),
         })
-        if control == "relative":
+        if self.control == "relative":
             lim = np.array([MAX_DXY, MAX_DXY, MAX_DZ, MAX_DYAW, 1.0], np.float32)
             self.action_space = spaces.Box(-lim, lim, dtype=np.float32)
         else:
@@ -277,15 +294,6 @@ class TabletopEnv(gym.Env):
             self.action_space = spaces.Box(
                 np.array([-r, -r, S.Z_MIN, -1, -1, -1], np.float32),
                 np.array([r, r, S.Z_MAX, 1, 1, 1], np.float32), dtype=np.float32)
-        self._target = np.array([0.0, 0.0, 0.2, 0.0])   # x, y, z, yaw of the mocap target
-        self._grip = -1.0
-        self._steps = 0
-        self._seed = None
-        self._rotation = 0.0
-        self._colors = ("",) * K
-        self._instruction = ""
-        self._physics_error = False
-        self._last_exec = (np.zeros(5, np.float32), np.zeros(6, np.float32))
 
     # ------------------------------------------------------------------ sampling
     def _sample_layout(self, rng: np.random.Generator):
@@ -423,6 +431,28 @@ class TabletopEnv(gym.Env):
         """
         a = self._check_action(action)
         cur = self._target.copy()
+        new, grip = self._next_target(cur, *self._command(a, cur))
+        self._grip = grip
+        exec_rel = np.array([new[0] - cur[0], new[1] - cur[1], new[2] - cur[2],
+                             wrap_angle(new[3] - cur[3]), grip], np.float32)
+        self._target = new
+        self._last_exec = (exec_rel, self._absolute_of_target(new))
+
+        d = self.data
+        d.ctrl[:] = S.FINGER_MAX * (1.0 - grip) / 2.0
+        if self._simulate(cur, new):
+            self._physics_error = True
+        self._steps += 1
+        success = (not self._physics_error) and self._success()
+        terminated = bool(success or self._physics_error)
+        truncated = bool(self._steps >= self.max_steps and not terminated)
+        if self._physics_error:
+            self._sanitize_state()
+        return self._obs(), float(success), terminated, truncated, self._info(success)
+
+    def _command(self, a: np.ndarray, cur: np.ndarray):
+        """The commanded change ``(dxy (2,), dz, dyaw, grip)`` of a checked action ``a`` from
+        the current mocap target ``cur`` = (x, y, z, yaw), before any limit."""
         if self.control == "relative":
             dxy, dz, dyaw, grip = a[:2], a[2], a[3], a[4]
         else:
@@ -431,6 +461,12 @@ class TabletopEnv(gym.Env):
             n = math.hypot(a[3], a[4])
             dyaw = float(wrap_angle(math.atan2(a[4], a[3]) - cur[3])) if n > 1e-6 else 0.0
             grip = a[5]
+        return dxy, dz, dyaw, grip
+
+    @staticmethod
+    def _next_target(cur: np.ndarray, dxy, dz, dyaw, grip):
+        """``(new target (4,), grip)``: the step clipped to ``MAX_DXY``/``MAX_DZ``/``MAX_DYAW``,
+        the target kept in the workspace disk and ``[Z_MIN, Z_MAX]``, grip in [-1, 1]."""
         nrm = float(np.linalg.norm(dxy))
         if nrm > MAX_DXY:
             dxy = dxy * (MAX_DXY / nrm)
@@ -444,14 +480,13 @@ class TabletopEnv(gym.Env):
             new[:2] *= S.WORKSPACE_RADIUS / r
         new[2] = float(np.clip(cur[2] + dz, S.Z_MIN, S.Z_MAX))
         new[3] = float(wrap_angle(cur[3] + dyaw))
-        self._grip = grip
-        exec_rel = np.array([new[0] - cur[0], new[1] - cur[1], new[2] - cur[2],
-                             wrap_angle(new[3] - cur[3]), grip], np.float32)
-        self._target = new
-        self._last_exec = (exec_rel, self._absolute_of_target(new))
+        return new, grip
 
+    def _simulate(self, cur: np.ndarray, new: np.ndarray) -> bool:
+        """Run the ``N_SUBSTEPS`` physics steps, moving the mocap target linearly from ``cur`` to
+        ``new``; returns whether the physics failed (an exception, a new bad-qacc/qvel/qpos
+        warning, a non-finite or runaway state)."""
         d = self.data
-        d.ctrl[:] = S.FINGER_MAX * (1.0 - grip) / 2.0
         nwarn0 = self._n_bad_warnings()
         dyaw_full = float(wrap_angle(new[3] - cur[3]))
         err = False
@@ -464,23 +499,19 @@ class TabletopEnv(gym.Env):
                 mujoco.mj_step(self.model, d)
         except Exception:  # pragma: no cover - mujoco raises only on severe errors
             err = True
-        if (err or self._n_bad_warnings() > nwarn0
-                or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel))
-                or np.abs(d.qpos).max() > 10.0):
-            self._physics_error = True
-        self._steps += 1
-        success = (not self._physics_error) and self._success()
-        terminated = bool(success or self._physics_error)
-        truncated = bool(self._steps >= self.max_steps and not terminated)
-        if self._physics_error:
-            # leave a finite, valid state behind so that obs stays inside the space
-            d.qpos[~np.isfinite(d.qpos)] = 0.0
-            d.qvel[:] = 0.0
-            try:
-                mujoco.mj_forward(self.model, d)
-            except Exception:  # pragma: no cover
-                pass
-        return self._obs(), float(success), terminated, truncated, self._info(success)
+        return bool(err or self._n_bad_warnings() > nwarn0
+                    or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel))
+                    or np.abs(d.qpos).max() > 10.0)
+
+    def _sanitize_state(self) -> None:
+        """After a physics error: leave a finite, valid state behind so that obs stays inside the space."""
+        d = self.data
+        d.qpos[~np.isfinite(d.qpos)] = 0.0
+        d.qvel[:] = 0.0
+        try:
+            mujoco.mj_forward(self.model, d)
+        except Exception:  # pragma: no cover
+            pass
 
     def _n_bad_warnings(self) -> int:
         W = mujoco.mjtWarning

@@ -128,64 +128,61 @@ class Expert:
         for _ in range(8):  # phase transitions within one call
             ph = self.phase
             if ph == "approach":
-                wp = np.array([*self.grasp_xy, self.hover, self.grasp_yaw])
-                a, done = self._toward(cur, wp, -1.0)
-                if done:
-                    self.phase = "descend"
-                    continue
+                a = self._go(cur, np.array([*self.grasp_xy, self.hover, self.grasp_yaw]), -1.0, "descend")
+            elif ph == "descend":
+                a = self._go(cur, np.array([*self.grasp_xy, self.grasp_z, self.grasp_yaw]), -1.0, "close",
+                             vmax=0.012, wait=self.n_close)
+            elif ph == "close":
+                a = self._hold(1.0, "lift")
+            elif ph == "lift":
+                a = self._lift(cur, obs, info)
+            elif ph == "carry":
+                a = self._go(cur, np.array([*self.place_xy, self.carry, self.place_yaw]), 1.0, "lower")
+            elif ph == "lower":
+                a = self._go(cur, np.array([*self.place_xy, self.place_z, self.place_yaw]), 1.0, "open",
+                             vmax=0.012, wait=self.n_open)
+            elif ph == "open":
+                a = self._hold(-1.0, "retreat")
+            else:  # retreat
+                a, _ = self._toward(cur, np.array([*cur[:2], self.hover, cur[3]]), -1.0)
+            if a is not None:
                 return a
-            if ph == "descend":
-                wp = np.array([*self.grasp_xy, self.grasp_z, self.grasp_yaw])
-                a, done = self._toward(cur, wp, -1.0, vmax=0.012)
-                if done:
-                    self.phase, self.wait = "close", self.n_close
-                    continue
-                return a
-            if ph == "close":
-                if self.wait > 0:
-                    self.wait -= 1
-                    return np.array([0, 0, 0, 0, 1.0])
-                self.phase = "lift"
-                continue
-            if ph == "lift":
-                wp = np.array([*cur[:2], self.carry, cur[3]])
-                a, done = self._toward(cur, wp, 1.0)
-                if done:
-                    p, _ = self._obj(info, self.spec.mover)
-                    if p[2] < self.obj_half + 0.03 and self.retries < 3:   # missed: regrasp
-                        self.retries += 1
-                        self._plan_grasp(obs, info)
-                        self.phase = "approach"
-                        return np.array([0, 0, 0, 0, -1.0])
-                    self._plan_place(obs, info)
-                    self.phase = "carry"
-                    continue
-                return a
-            if ph == "carry":
-                wp = np.array([*self.place_xy, self.carry, self.place_yaw])
-                a, done = self._toward(cur, wp, 1.0)
-                if done:
-                    self.phase = "lower"
-                    continue
-                return a
-            if ph == "lower":
-                wp = np.array([*self.place_xy, self.place_z, self.place_yaw])
-                a, done = self._toward(cur, wp, 1.0, vmax=0.012)
-                if done:
-                    self.phase, self.wait = "open", self.n_open
-                    continue
-                return a
-            if ph == "open":
-                if self.wait > 0:
-                    self.wait -= 1
-                    return np.array([0, 0, 0, 0, -1.0])
-                self.phase = "retreat"
-                continue
-            # retreat
-            wp = np.array([*cur[:2], self.hover, cur[3]])
-            a, _ = self._toward(cur, wp, -1.0)
-            return a
         return np.array([0, 0, 0, 0, -1.0])
+
+    def _go(self, cur, wp, grip: float, nxt: str, vmax=None, wait=None):
+        """Move toward waypoint ``wp`` (x, y, z, yaw) with ``grip``; once there, switch to phase
+        ``nxt`` (and set the wait counter to ``wait`` when given) and return ``None``."""
+        a, done = self._toward(cur, wp, grip, vmax=vmax)
+        if not done:
+            return a
+        self.phase = nxt
+        if wait is not None:
+            self.wait = wait
+        return None
+
+    def _hold(self, grip: float, nxt: str):
+        """Hold still with ``grip`` while the wait counter runs; then switch to ``nxt`` (``None``)."""
+        if self.wait > 0:
+            self.wait -= 1
+            return np.array([0, 0, 0, 0, grip])
+        self.phase = nxt
+        return None
+
+    def _lift(self, cur, obs, info):
+        """Lift to the carry height; there, regrasp (at most 3 times) when the object was missed,
+        else plan the placement and switch to ``carry`` (``None``)."""
+        a, done = self._toward(cur, np.array([*cur[:2], self.carry, cur[3]]), 1.0)
+        if not done:
+            return a
+        p, _ = self._obj(info, self.spec.mover)
+        if p[2] < self.obj_half + 0.03 and self.retries < 3:   # missed: regrasp
+            self.retries += 1
+            self._plan_grasp(obs, info)
+            self.phase = "approach"
+            return np.array([0, 0, 0, 0, -1.0])
+        self._plan_place(obs, info)
+        self.phase = "carry"
+        return None
 
     def act(self, obs, info) -> np.ndarray:
         """Action (float32) for ``self.control``: relative (5,) or absolute (6,)."""

@@ -29,6 +29,9 @@ mid-chunk holds still until the chunk is over, is then reset (masked reset) with
 episode's seed and joins the next prediction.  Envs with no episode left are stepped with a
 "hold" action and ignored.  ``make_vec_env`` uses the ``spawn`` start method: scripts that call
 this module must guard their entry point with ``if __name__ == "__main__":``.
+
+Why one file of a little over 500 lines: the seeding rule, the argument checks and the
+episode loop are the one rollout of the project; they are read together.
 """
 from __future__ import annotations
 
@@ -223,129 +226,186 @@ def _hold_actions(state: np.ndarray, control: str) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def _run(cfg: dict) -> dict:
-    from tqdm import tqdm
+class _Rollout:
+    """The mutable state of one :func:`_run` over a vector env of ``W`` envs.
 
-    policy, E, W = cfg["policy"], cfg["episodes"], cfg["workers"]
-    seed, base, H, A, n_exec = cfg["seed"], cfg["seed_base"], cfg["H"], cfg["A"], cfg["n_exec"]
-    device, priv, rot = cfg["device"], cfg["priv"], cfg["rotation"]
-    success = [False] * E
-    length = [0] * E
-    calls = [0] * E
-    frames: dict[int, list] = {}
-    slot_ep = np.full(W, -1, np.int64)        # episode index running in each env (-1: none)
-    cur: dict[str, Any] = {}                  # per-env latest observation / privileged info
+    Per episode (``E``): ``success``, ``length`` (env steps) and ``calls`` (predictions made);
+    ``frames`` maps scene seed -> recorded top images.  Per env slot: ``slot_ep`` (W,) the
+    episode running there (-1: none) and ``cur`` its latest observation -- ``top``/``wrist``
+    (W, S, S, 3) uint8, ``state`` (W, 6) float32, ``instruction`` (W strings) and one
+    ``"priv:" + key`` array (W, ...) per privileged info key."""
 
-    def store(obs, info, rows):
-        if not cur:
-            cur.update(top=np.empty((W,) + obs["top"].shape[1:], np.uint8),
-                       wrist=np.empty((W,) + obs["wrist"].shape[1:], np.uint8),
-                       state=np.empty((W,) + obs["state"].shape[1:], np.float32),
-                       instruction=[""] * W)
-            for k in priv:
-                if k not in info:
-                    raise ValueError(f"policy.privileged_keys asks for info[{k!r}], which the env does not "
-                                     f"provide (info keys: {sorted(x for x in info if not x.startswith('_'))})")
-                v = np.asarray(info[k])
-                cur["priv:" + k] = np.empty(v.shape, v.dtype)
+    def __init__(self, cfg: dict):
+        self.cfg, E, W = cfg, cfg["episodes"], cfg["workers"]
+        self.success = [False] * E
+        self.length = [0] * E
+        self.calls = [0] * E
+        self.frames: dict[int, list] = {}
+        self.slot_ep = np.full(W, -1, np.int64)        # episode index running in each env (-1: none)
+        self.cur: dict[str, Any] = {}                  # per-env latest observation / privileged info
+        self.next_ep = W
+
+    def _allocate(self, obs, info) -> None:
+        """Create the ``cur`` buffers from the first observation; check the privileged keys."""
+        W, cur = self.cfg["workers"], self.cur
+        cur.update(top=np.empty((W,) + obs["top"].shape[1:], np.uint8),
+                   wrist=np.empty((W,) + obs["wrist"].shape[1:], np.uint8),
+                   state=np.empty((W,) + obs["state"].shape[1:], np.float32),
+                   instruction=[""] * W)
+        for k in self.cfg["priv"]:
+            if k not in info:
+                raise ValueError(f"policy.privileged_keys asks for info[{k!r}], which the env does not "
+                                 f"provide (info keys: {sorted(x for x in info if not x.startswith('_'))})")
+            v = np.asarray(info[k])
+            cur["priv:" + k] = np.empty(v.shape, v.dtype)
+
+    def store(self, obs, info, rows) -> None:
+        """Copy env rows ``rows`` of a vector observation and info into ``cur``."""
+        if not self.cur:
+            self._allocate(obs, info)
+        cur = self.cur
         for s in rows:
             cur["top"][s], cur["wrist"][s], cur["state"][s] = obs["top"][s], obs["wrist"][s], obs["state"][s]
             cur["instruction"][s] = str(obs["instruction"][s])
-            for k in priv:
+            for k in self.cfg["priv"]:
                 cur["priv:" + k][s] = np.asarray(info[k])[s]
 
-    env = make_vec_env(cfg["task"], W, control=cfg["control"], **cfg["env_kwargs"])
-    bar = tqdm(total=E, desc=cfg["task"], unit="ep", file=sys.stderr, disable=not cfg["progress"],
+    def start(self, env) -> None:
+        """Reset every env to the first ``W`` episodes."""
+        W, base = self.cfg["workers"], self.cfg["seed_base"]
+        self.slot_ep[:] = np.arange(W)
+        obs, info = env.reset(seed=[base + i for i in range(W)], options={"rotation": self.cfg["rotation"]})
+        self.store(obs, info, range(W))
+        if self.cfg["record_frames"]:
+            for s in range(W):
+                self.frames[base + s] = [self.cur["top"][s].copy()]
+
+    def batch(self, rows) -> dict:
+        """The policy batch of env rows ``rows`` (layout of :class:`RolloutPolicy`)."""
+        cur, cfg, device = self.cur, self.cfg, self.cfg["device"]
+        batch = {"top": torch.from_numpy(cur["top"][rows]).to(device),
+                 "wrist": torch.from_numpy(cur["wrist"][rows]).to(device),
+                 "state": torch.from_numpy(cur["state"][rows]).to(device),
+                 "instruction": ([cur["instruction"][s] for s in rows] if cfg["instruction"] is None
+                                 else [cfg["instruction"]] * len(rows))}
+        for k in cfg["priv"]:
+            batch[k] = _to_batch_value(cur["priv:" + k][rows], device)
+        return batch
+
+    def predict(self, rows) -> np.ndarray:
+        """One chunk ``(len(rows), H, A)`` float32 for the episodes in env rows ``rows``, with
+        each episode's seeded noise (counts the call); checks its shape and finiteness."""
+        cfg, eps = self.cfg, self.slot_ep[rows]
+        H, A, n_exec, base, device = cfg["H"], cfg["A"], cfg["n_exec"], cfg["seed_base"], cfg["device"]
+        batch = self.batch(rows)
+        noise = np.stack([episode_noise(cfg["seed"], base + e, self.calls[e], (H, A)) for e in eps])
+        for e in eps:
+            self.calls[e] += 1
+        with torch.no_grad():
+            chunk = _as_numpy(cfg["policy"].predict_action_chunk(batch, torch.from_numpy(noise).to(device)))
+        if chunk.ndim != 3 or chunk.shape[0] != len(rows) or chunk.shape[2] != A or chunk.shape[1] < n_exec:
+            raise ValueError(f"policy.predict_action_chunk returned shape {chunk.shape}; expected "
+                             f"({len(rows)}, {H}, {A}) with at least n_action_steps={n_exec} steps")
+        if not np.all(np.isfinite(chunk[:, :n_exec])):
+            bad = sorted(int(base + e) for e, ok in zip(eps, np.isfinite(chunk[:, :n_exec]).all(axis=(1, 2)))
+                         if not ok)
+            raise ValueError(f"policy returned non-finite actions for scene seeds {bad}")
+        return chunk
+
+    def execute(self, env, rows, chunk: np.ndarray, bar) -> np.ndarray:
+        """Step the first ``n_exec`` actions of ``chunk`` open loop in env rows ``rows`` (the
+        other envs, and those whose episode ended, hold still); record lengths, outcomes and
+        frames.  Returns ``live`` (W,) bool: the envs whose episode is still running."""
+        cfg, W = self.cfg, self.cfg["workers"]
+        live = np.zeros(W, bool)
+        live[rows] = True
+        for t in range(cfg["n_exec"]):
+            act = _hold_actions(self.cur["state"], cfg["control"])   # ended / idle envs hold still
+            lv = live[rows]
+            act[rows[lv]] = np.clip(chunk[lv, t], cfg["low"], cfg["high"])
+            obs, _, term, trunc, info = env.step(act.astype(np.float32))
+            self.store(obs, info, range(W))
+            ok = np.asarray(info["success"], bool)
+            done = np.asarray(term, bool) | np.asarray(trunc, bool)
+            self._record_step(live, ok, done, bar)
+            if not live.any():
+                break
+        return live
+
+    def _record_step(self, live: np.ndarray, ok: np.ndarray, done: np.ndarray, bar) -> None:
+        """Count one env step of every ``live`` env; end (in ``live``) those that are ``done``."""
+        for s in np.nonzero(live)[0]:
+            e = int(self.slot_ep[s])
+            self.length[e] += 1
+            if self.cfg["record_frames"]:
+                self.frames[self.cfg["seed_base"] + e].append(self.cur["top"][s].copy())
+            if done[s]:
+                self.success[e] = bool(ok[s])
+                live[s] = False
+                bar.set_postfix(success=f"{sum(self.success)}/{bar.n + 1}", refresh=False)
+                bar.update(1)
+
+    def refill(self, env, rows, live: np.ndarray) -> None:
+        """Envs among ``rows`` whose episode ended take the next episodes (in slot order:
+        deterministic) with a masked reset, or go idle when none is left."""
+        W, E, base = self.cfg["workers"], self.cfg["episodes"], self.cfg["seed_base"]
+        ended = [s for s in rows if not live[s]]
+        reset = np.zeros(W, bool)
+        seeds: list = [None] * W
+        for s in ended:
+            if self.next_ep < E:
+                self.slot_ep[s] = self.next_ep
+                seeds[s] = base + self.next_ep
+                reset[s] = True
+                self.next_ep += 1
+            else:
+                self.slot_ep[s] = -1
+        if reset.any():
+            opts = {"rotation": self.cfg["rotation"]}
+            if not reset.all():
+                opts["reset_mask"] = reset   # gymnasium pops it from this (fresh) dict
+            obs, info = env.reset(seed=seeds, options=opts)
+            # a masked reset returns {} info (zeros) for the other envs: keep only reset rows
+            self.store(obs, info, np.nonzero(reset)[0])
+            if self.cfg["record_frames"]:
+                for s in np.nonzero(reset)[0]:
+                    self.frames[int(seeds[s])] = [self.cur["top"][s].copy()]
+
+    def result(self) -> dict:
+        """The :func:`run_episodes` result dict."""
+        cfg, E, base, success, length = self.cfg, self.cfg["episodes"], self.cfg["seed_base"], self.success, self.length
+        k = int(sum(success))
+        out = {"task": cfg["task"], "episodes": E, "successes": k, "success_rate": k / E, "ci95": wilson(k, E),
+               "per_episode": [{"seed": base + i, "success": success[i], "length": length[i]} for i in range(E)],
+               "mean_length": float(np.mean(length)), "seed": cfg["seed"], "seed_base": base,
+               "rotation_deg": math.degrees(cfg["rotation"]), "n_action_steps": cfg["n_exec"],
+               "workers": cfg["workers"], "control": cfg["control"]}
+        if cfg["instruction"] is not None:
+            out["instruction_override"] = cfg["instruction"]
+        if cfg["record_frames"]:
+            out["frames"] = {s: self.frames[s] for s in sorted(self.frames)}
+        return out
+
+
+def _run(cfg: dict) -> dict:
+    """Run the episodes of a :func:`_prepare` config (the scheduling of the module docstring)."""
+    from tqdm import tqdm
+
+    st = _Rollout(cfg)
+    env = make_vec_env(cfg["task"], cfg["workers"], control=cfg["control"], **cfg["env_kwargs"])
+    bar = tqdm(total=cfg["episodes"], desc=cfg["task"], unit="ep", file=sys.stderr, disable=not cfg["progress"],
                dynamic_ncols=True)
     try:
-        slot_ep[:] = np.arange(W)
-        next_ep = W
-        obs, info = env.reset(seed=[base + i for i in range(W)], options={"rotation": rot})
-        store(obs, info, range(W))
-        if cfg["record_frames"]:
-            for s in range(W):
-                frames[base + s] = [cur["top"][s].copy()]
-        while (slot_ep >= 0).any():
-            rows = np.nonzero(slot_ep >= 0)[0]
-            eps = slot_ep[rows]
-            batch = {"top": torch.from_numpy(cur["top"][rows]).to(device),
-                     "wrist": torch.from_numpy(cur["wrist"][rows]).to(device),
-                     "state": torch.from_numpy(cur["state"][rows]).to(device),
-                     "instruction": ([cur["instruction"][s] for s in rows] if cfg["instruction"] is None
-                                     else [cfg["instruction"]] * len(rows))}
-            for k in priv:
-                batch[k] = _to_batch_value(cur["priv:" + k][rows], device)
-            noise = np.stack([episode_noise(seed, base + e, calls[e], (H, A)) for e in eps])
-            for e in eps:
-                calls[e] += 1
-            with torch.no_grad():
-                chunk = _as_numpy(policy.predict_action_chunk(batch, torch.from_numpy(noise).to(device)))
-            if chunk.ndim != 3 or chunk.shape[0] != len(rows) or chunk.shape[2] != A or chunk.shape[1] < n_exec:
-                raise ValueError(f"policy.predict_action_chunk returned shape {chunk.shape}; expected "
-                                 f"({len(rows)}, {H}, {A}) with at least n_action_steps={n_exec} steps")
-            if not np.all(np.isfinite(chunk[:, :n_exec])):
-                bad = sorted(int(base + e) for e, ok in zip(eps, np.isfinite(chunk[:, :n_exec]).all(axis=(1, 2)))
-                             if not ok)
-                raise ValueError(f"policy returned non-finite actions for scene seeds {bad}")
-            live = np.zeros(W, bool)
-            live[rows] = True
-            for t in range(n_exec):
-                act = _hold_actions(cur["state"], cfg["control"])   # ended / idle envs hold still
-                lv = live[rows]
-                act[rows[lv]] = np.clip(chunk[lv, t], cfg["low"], cfg["high"])
-                obs, _, term, trunc, info = env.step(act.astype(np.float32))
-                store(obs, info, range(W))
-                ok = np.asarray(info["success"], bool)
-                done = np.asarray(term, bool) | np.asarray(trunc, bool)
-                for s in np.nonzero(live)[0]:
-                    e = int(slot_ep[s])
-                    length[e] += 1
-                    if cfg["record_frames"]:
-                        frames[base + e].append(cur["top"][s].copy())
-                    if done[s]:
-                        success[e] = bool(ok[s])
-                        live[s] = False
-                        bar.set_postfix(success=f"{sum(success)}/{bar.n + 1}", refresh=False)
-                        bar.update(1)
-                if not live.any():
-                    break
-            # envs whose episode ended take the next episodes (in slot order: deterministic)
-            ended = [s for s in rows if not live[s]]
-            reset = np.zeros(W, bool)
-            seeds: list = [None] * W
-            for s in ended:
-                if next_ep < E:
-                    slot_ep[s] = next_ep
-                    seeds[s] = base + next_ep
-                    reset[s] = True
-                    next_ep += 1
-                else:
-                    slot_ep[s] = -1
-            if reset.any():
-                opts = {"rotation": rot}
-                if not reset.all():
-                    opts["reset_mask"] = reset   # gymnasium pops it from this (fresh) dict
-                obs, info = env.reset(seed=seeds, options=opts)
-                # a masked reset returns {} info (zeros) for the other envs: keep only reset rows
-                store(obs, info, np.nonzero(reset)[0])
-                if cfg["record_frames"]:
-                    for s in np.nonzero(reset)[0]:
-                        frames[int(seeds[s])] = [cur["top"][s].copy()]
+        st.start(env)
+        while (st.slot_ep >= 0).any():
+            rows = np.nonzero(st.slot_ep >= 0)[0]
+            chunk = st.predict(rows)
+            live = st.execute(env, rows, chunk, bar)
+            st.refill(env, rows, live)
     finally:
         bar.close()
         env.close()
-
-    k = int(sum(success))
-    out = {"task": cfg["task"], "episodes": E, "successes": k, "success_rate": k / E, "ci95": wilson(k, E),
-           "per_episode": [{"seed": base + i, "success": success[i], "length": length[i]} for i in range(E)],
-           "mean_length": float(np.mean(length)), "seed": seed, "seed_base": base,
-           "rotation_deg": math.degrees(rot), "n_action_steps": n_exec, "workers": W,
-           "control": cfg["control"]}
-    if cfg["instruction"] is not None:
-        out["instruction_override"] = cfg["instruction"]
-    if cfg["record_frames"]:
-        out["frames"] = {s: frames[s] for s in sorted(frames)}
-    return out
+    return st.result()
 
 
 def run_episodes(policy: RolloutPolicy, task: str, episodes: int, *, seed: int = 0,

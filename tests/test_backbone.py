@@ -87,6 +87,21 @@ def test_pretrain_tiny_decreases_loss(tmp_path):
         pretrain_backbone(dict(frames, focus_xy=focus[:, :1]), steps=1, **BK, half_width=0.22)
 
 
+def test_pretrain_progress_bar_and_summary(capsys):
+    """``progress`` (default on) draws a tqdm bar on stderr and ends with a one-line summary;
+    ``progress=False`` writes nothing there; the curve is the same either way."""
+    rng = np.random.default_rng(2)
+    top = rng.integers(0, 255, (8, 32, 32, 3), dtype=np.uint8)
+    frames = dict(top=top, wrist=top.copy(), focus_xy=rng.uniform(-0.1, 0.1, (8, 2, 2)).astype(np.float32))
+    quiet = pretrain_backbone(frames, steps=2, batch=4, log_every=1, log=None, progress=False, **BK,
+                              half_width=0.22).pretrain_log
+    assert capsys.readouterr().err == ""
+    shown = pretrain_backbone(frames, steps=2, batch=4, log_every=1, log=None, **BK, half_width=0.22).pretrain_log
+    err = capsys.readouterr().err
+    assert "pretrain" in err and err.rstrip().splitlines()[-1].startswith("pretrained 2 steps in ")
+    assert [(r["rec"], r["ground"]) for r in quiet] == [(r["rec"], r["ground"]) for r in shown]
+
+
 def test_pretrain_grounding_weights_points_away_from_the_gripper():
     """With ``state`` in the frames, grounding points at the gripper get weight ~0: when every
     focus point sits on the gripper the grounding loss vanishes; far away it is the plain MSE."""

@@ -478,6 +478,18 @@ def test_scene_frames_put_the_gripper_anywhere():
         scene_frames("place", 0)
 
 
+def test_scene_frames_progress_bar_and_summary(capsys):
+    """scene_frames draws a tqdm bar on stderr and ends with a one-line summary (default);
+    ``progress=False`` writes nothing there; the frames are the same either way."""
+    from sim.collect import scene_frames
+    quiet = scene_frames("place", 2, seed_start=500_000, image_size=16, progress=False)
+    assert capsys.readouterr().err == ""
+    shown = scene_frames("place", 2, seed_start=500_000, image_size=16)
+    err = capsys.readouterr().err
+    assert "render place" in err and err.rstrip().splitlines()[-1].startswith("rendered 2 scenes in ")
+    assert np.array_equal(quiet["top"], shown["top"]) and np.array_equal(quiet["state"], shown["state"])
+
+
 def test_place_gripper_teleports_and_checks_its_input():
     """TabletopEnv.place_gripper moves the commanded pose and the welded gripper body without
     stepping physics (objects stay put), and the wrist camera sees the difference."""
