@@ -80,6 +80,12 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path, data: bytes | Callable[[str], None]) -> Path:
     """Write ``data`` (bytes, or a function that writes the file at the path it is given)
     to ``path`` atomically: readers see the old file or the new one, never a mix.
@@ -104,6 +110,7 @@ def atomic_write(path, data: bytes | Callable[[str], None]) -> Path:
                 f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; the result gets the usual mode
         os.replace(tmp, path)
     except BaseException:
         if fd >= 0:

@@ -406,3 +406,14 @@ def test_run_flags_and_policy_flags_land_where_they_belong(tmp_path):
     from models import PolicyConfig
     assert {f.name for f in dataclasses.fields(train.Config)} & {f.name for f in dataclasses.fields(PolicyConfig)} \
         == {"backbone"}  # the one shared name, kept apart on purpose
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    """Files written through safeio get 0666 & ~umask like any other file (not mkstemp's 0600)."""
+    import stat
+    old = os.umask(0o022)
+    try:
+        p = safeio.atomic_write_text(tmp_path / "a.txt", "x")
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+    finally:
+        os.umask(old)
