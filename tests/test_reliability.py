@@ -417,3 +417,31 @@ def test_written_files_get_the_usual_permissions(tmp_path):
         assert stat.S_IMODE(p.stat().st_mode) == 0o644
     finally:
         os.umask(old)
+
+
+def test_kill_during_pretraining_keeps_the_previous_backbone(shared, tmp_path):
+    """kill -9 of a backbone pretraining at a random moment: the backbone file at --out is the
+    previous good one (verified, same fingerprint) or, once the new one is complete, the new one;
+    never a partial file; a rerun completes."""
+    import random
+    import signal
+    import time
+
+    from models.backbone import Backbone
+    train.main(tiny(shared, shared["root"] / "for-pretrain", steps=1))  # the dataset exists from here on
+    data = next(Path(shared["data"]).iterdir())
+    out = tmp_path / "bb.safetensors"
+    Backbone(image_size=64, patch=8, vit_dim=16, vit_depth=1, heads=2).save(out)
+    before = Backbone.load(out).fingerprint()
+    cmd = [sys.executable, "-m", "experiments.pretrain_backbone", "--data", str(data), "--steps", "400",
+           "--batch", "4", "--scenes", "2", "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(random.Random(0).uniform(4.0, 8.0))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert Backbone.load(out).fingerprint() == before  # 400 steps take far longer than the kill delay
+    others = [x.name for x in tmp_path.iterdir() if x.name != "bb.safetensors"]
+    assert all(n.startswith(".bb.safetensors.") and n.endswith(".tmp") for n in others), others  # only our temp
+    r = subprocess.run(cmd[:6] + ["2"] + cmd[7:], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert Backbone.load(out).fingerprint() != before
