@@ -28,7 +28,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,55 +36,51 @@ import torch
 import torch.distributed as dist
 
 from models import Policy, PolicyConfig, validate_config
+from models.policy import config_field
 
 # ----------------------------------------------------------------------------- config
 
 
-def opt(default, help: str):
-    """A config field with its help text (the command line is generated from these)."""
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class Config:
-    tasks: str = opt("place", "comma-separated task names, or 'all' (place, pick_place, stack, align)")
-    data_fraction: float = opt(1.0, "fraction of the demos of each task used (sample-efficiency runs), in (0, 1]")
-    episodes: int = opt(100, "demonstrations collected per task when missing")
-    data_dir: str = opt("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
-    backbone: str = opt("checkpoints/backbone-scenes.safetensors", "frozen backbone weights (pretrained there if missing)")
-    pretrain_steps: int = opt(1000, "backbone pretraining steps (when the backbone is missing)")
-    pretrain_scenes: int = opt(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
-    cache_dir: str = opt("cache", "frozen-backbone feature cache, keyed by weights + data")
-    steps: int = opt(2000, "training steps")
-    batch_size: int = opt(64, "global batch size (divided among DDP processes)")
-    noise_samples: int = opt(2, "(noise, flow time) draws per observation; the context is shared")
-    lr: float = opt(6e-4, "peak learning rate (AdamW, warmup then cosine)")
-    weight_decay: float = opt(1e-4, "AdamW weight decay")
-    warmup: int = opt(100, "linear warmup steps")
-    seed: int = opt(0, "seed of the batches, noise and initialisation")
-    out: str = opt("runs/default", "run directory: config.json, policy/, checkpoint/, metrics.jsonl, eval.json")
-    resume: bool = opt(False, "require a checkpoint in OUT (rerunning resumes anyway when one exists)")
-    device: str = opt("cpu", "torch device (cpu, cuda, cuda:1, ...)")
-    bf16: bool = opt(False, "bf16 autocast (measured slower than fp32 for these small models on CPU)")
-    ckpt_every: int = opt(250, "checkpoint every N steps (and at the end)")
-    log_every: int = opt(25, "log a metrics line every N steps")
-    focus_weight: float = opt(1.0, "weight of that loss (models.policy.Policy.forward)")
-    focus_near: float = opt(0.05, "metres: down-weight focus points the gripper is at (0 = off)")
+    tasks: str = config_field("place", "comma-separated task names, or 'all' (place, pick_place, stack, align)")
+    data_fraction: float = config_field(1.0, "fraction of the demos of each task used (sample-efficiency runs), in (0, 1]")
+    episodes: int = config_field(100, "demonstrations collected per task when missing")
+    data_dir: str = config_field("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
+    backbone: str = config_field("checkpoints/backbone-scenes.safetensors", "frozen backbone weights (pretrained there if missing)")
+    pretrain_steps: int = config_field(1000, "backbone pretraining steps (when the backbone is missing)")
+    pretrain_scenes: int = config_field(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
+    cache_dir: str = config_field("cache", "frozen-backbone feature cache, keyed by weights + data")
+    steps: int = config_field(2000, "training steps")
+    batch_size: int = config_field(64, "global batch size (divided among DDP processes)")
+    noise_samples: int = config_field(2, "(noise, flow time) draws per observation; the context is shared")
+    lr: float = config_field(6e-4, "peak learning rate (AdamW, warmup then cosine)")
+    weight_decay: float = config_field(1e-4, "AdamW weight decay")
+    warmup: int = config_field(100, "linear warmup steps")
+    seed: int = config_field(0, "seed of the batches, noise and initialisation")
+    out: str = config_field("runs/default", "run directory: config.json, policy/, checkpoint/, metrics.jsonl, eval.json")
+    resume: bool = config_field(False, "require a checkpoint in OUT (rerunning resumes anyway when one exists)")
+    device: str = config_field("cpu", "torch device (cpu, cuda, cuda:1, ...)")
+    bf16: bool = config_field(False, "bf16 autocast (measured slower than fp32 for these small models on CPU)")
+    ckpt_every: int = config_field(250, "checkpoint every N steps (and at the end)")
+    log_every: int = config_field(25, "log a metrics line every N steps")
+    focus_weight: float = config_field(1.0, "weight of that loss (models.policy.Policy.forward)")
+    focus_near: float = config_field(0.05, "metres: down-weight focus points the gripper is at (0 = off)")
     # the policy's architecture: every field of models.PolicyConfig is a flag of the same name
-    policy: PolicyConfig = field(default_factory=PolicyConfig, metadata={"help": "the policy (models.PolicyConfig)"})
+    policy: PolicyConfig = config_field(PolicyConfig, "the policy (models.PolicyConfig)")
     # training-distribution restriction (rotation-generalisation experiment)
-    narrow: bool = opt(False, "demos from a narrow scene distribution: objects in the half disk x > 0 "
+    narrow: bool = config_field(False, "demos from a narrow scene distribution: objects in the half disk x > 0 "
                               "(sector -90..90 deg) with yaws in -20..20 deg")
-    start_radius: float = opt(0.10, "metres: the gripper starts above a random point of this disk (0 = table centre)")
+    start_radius: float = config_field(0.10, "metres: the gripper starts above a random point of this disk (0 = table centre)")
     # evaluation at the end
-    eval_episodes: int = opt(50, "seeded evaluation episodes per task at the end (0 = none)")
-    eval_workers: int = opt(2, "parallel environments of that evaluation")
-    eval_seed: int = opt(0, "seed of the evaluation's policy noise (scene seeds: sim.EVAL_SEED_BASE + i)")
+    eval_episodes: int = config_field(50, "seeded evaluation episodes per task at the end (0 = none)")
+    eval_workers: int = config_field(2, "parallel environments of that evaluation")
+    eval_seed: int = config_field(0, "seed of the evaluation's policy noise (scene seeds: sim.EVAL_SEED_BASE + i)")
 
     def __post_init__(self):
         validate_config(self, TRAIN_RULES)
         import sim
-        names = list(sim.TASK_SPECS) if self.tasks == "all" else [t.strip() for t in self.tasks.split(",") if t.strip()]
+        names = self._task_names()
         if not names:
             raise ValueError(f"tasks={self.tasks!r} names no task")
         for t in names:
@@ -97,10 +93,14 @@ class Config:
         if not isinstance(self.policy, PolicyConfig):
             raise ValueError(f"policy must be a PolicyConfig, got {type(self.policy).__name__}")
 
+    def _task_names(self) -> list[str]:
+        """``tasks`` as written: every task for ``"all"``, else the comma-separated names."""
+        import sim
+        return list(sim.TASK_SPECS) if self.tasks == "all" else [t.strip() for t in self.tasks.split(",") if t.strip()]
+
     def task_list(self) -> list[str]:
         import sim
-        names = list(sim.TASK_SPECS) if self.tasks == "all" else [t.strip() for t in self.tasks.split(",") if t.strip()]
-        return [sim.task_spec(t).name for t in names]  # short names, e.g. "pick_place"
+        return [sim.task_spec(t).name for t in self._task_names()]  # short names, e.g. "pick_place"
 
     def scene_kwargs(self, narrow: bool | None = None) -> dict:
         """``TabletopEnv`` kwargs of the run's scenes (``sim.env.scene_kwargs``)."""

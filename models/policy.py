@@ -53,7 +53,7 @@ from .perceptor import (POSITION_REP, EquiPerceptor, RegularSpatialKeypoints, Re
                         frame_average, patch_position_features)
 
 __all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_pretrained", "from_pretrained",
-           "validate_config"]
+           "validate_config", "config_field"]
 
 VARIANTS = ("baseline", "equiactor", "equivla")
 
@@ -61,11 +61,12 @@ VARIANTS = ("baseline", "equiactor", "equivla")
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
 
 
-def _opt(default, help: str, **kw):
-    """A config field with its help text (train.py's command line is generated from these)."""
-    if callable(default) and not kw:
+def config_field(default, help: str):
+    """A config field with its help text (train.py's command line is generated from these);
+    a callable default (e.g. ``dict``) becomes the field's ``default_factory``."""
+    if callable(default):
         return field(default_factory=default, metadata={"help": help})
-    return field(default=default, metadata={"help": help, **kw})
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass
@@ -73,31 +74,31 @@ class PolicyConfig:
     """Everything needed to rebuild a policy (JSON-serialisable via ``dataclasses.asdict``); the
     defaults are the main job's.  Validated in ``__post_init__``; saved in every policy directory
     and read back verbatim (nothing is re-derived when a policy is loaded)."""
-    variant: str = _opt("equivla", "policy variant: baseline | equiactor | equivla")
-    group_order: int = _opt(8, "u of the rotation group C_u")
-    control: str = _opt("relative", "action parameterisation: relative | absolute")
-    horizon: int = _opt(16, "action chunk length H")
-    fields: int = _opt(16, "regular fields (width / u) of the action head")
-    depth: int = _opt(4, "action-head blocks")
-    heads: int = _opt(4, "attention heads (must divide fields)")
-    flow_steps: int = _opt(8, "Euler steps of the flow-matching sampler")
-    n_action_steps: int = _opt(8, "actions executed per chunk before re-planning (1..horizon)")
-    state_rep: str = _opt(STATE_REP, "representation of the state vector (sim.STATE_REP)")
-    action_rep: str = _opt("", "representation of an action ('' = the one of --control, sim.ACTION_REPS)")
-    cond_dim: int = _opt(128, "width of the flow-time conditioning")
-    inv_dim: int = _opt(0, "EquiPerceptor invariant-token width (0 = the backbone's width)")
-    mask_top: bool = _opt(True, "multiply the top image by the inscribed-disk mask (every variant)")
-    fa_subset: int = _opt(0, "stochastic frame averaging: 0 = all of G, m = m random elements")
-    beta_alpha: float = _opt(1.5, "flow-time Beta(alpha, beta) distribution: alpha")
-    beta_beta: float = _opt(1.0, "flow-time Beta(alpha, beta) distribution: beta")
-    beta_s: float = _opt(0.999, "flow time k = (s - b) / s: s")
-    backbone: dict = _opt(dict, "the frozen backbone's config (Backbone.config(); set when the policy is built)")
-    context_pos: bool = _opt(True, "add a (equivariant, for EquiVLA) position embedding to the visual context tokens")
-    keypoints: int = _opt(8, "spatial-softmax keypoint channels fed to the state token (0 = none)")
-    focus_aux: bool = _opt(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
-    focus_relative: bool = _opt(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
-    focus_oracle: bool = _opt(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
-    reassignment: str = _opt("consistent", "EquiVLA's token reassignment tau~: consistent (ties broken once per "
+    variant: str = config_field("equivla", "policy variant: baseline | equiactor | equivla")
+    group_order: int = config_field(8, "u of the rotation group C_u")
+    control: str = config_field("relative", "action parameterisation: relative | absolute")
+    horizon: int = config_field(16, "action chunk length H")
+    fields: int = config_field(16, "regular fields (width / u) of the action head")
+    depth: int = config_field(4, "action-head blocks")
+    heads: int = config_field(4, "attention heads (must divide fields)")
+    flow_steps: int = config_field(8, "Euler steps of the flow-matching sampler")
+    n_action_steps: int = config_field(8, "actions executed per chunk before re-planning (1..horizon)")
+    state_rep: str = config_field(STATE_REP, "representation of the state vector (sim.STATE_REP)")
+    action_rep: str = config_field("", "representation of an action ('' = the one of --control, sim.ACTION_REPS)")
+    cond_dim: int = config_field(128, "width of the flow-time conditioning")
+    inv_dim: int = config_field(0, "EquiPerceptor invariant-token width (0 = the backbone's width)")
+    mask_top: bool = config_field(True, "multiply the top image by the inscribed-disk mask (every variant)")
+    fa_subset: int = config_field(0, "stochastic frame averaging: 0 = all of G, m = m random elements")
+    beta_alpha: float = config_field(1.5, "flow-time Beta(alpha, beta) distribution: alpha")
+    beta_beta: float = config_field(1.0, "flow-time Beta(alpha, beta) distribution: beta")
+    beta_s: float = config_field(0.999, "flow time k = (s - b) / s: s")
+    backbone: dict = config_field(dict, "the frozen backbone's config (Backbone.config(); set when the policy is built)")
+    context_pos: bool = config_field(True, "add a (equivariant, for EquiVLA) position embedding to the visual context tokens")
+    keypoints: int = config_field(8, "spatial-softmax keypoint channels fed to the state token (0 = none)")
+    focus_aux: bool = config_field(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
+    focus_relative: bool = config_field(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
+    focus_oracle: bool = config_field(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
+    reassignment: str = config_field("consistent", "EquiVLA's token reassignment tau~: consistent (ties broken once per "
                                            "quarter-turn orbit: exact on quarter turns) | paper (independent argmin)")
 
     def __post_init__(self):

@@ -18,12 +18,17 @@ are refused before anything is written.
 """
 from __future__ import annotations
 
+import contextlib
+import json
 import math
+import os
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 
 import safeio
 
@@ -153,19 +158,15 @@ class StageLog:
     """
 
     def __init__(self, out, enabled: bool = True):
-        import time
         self.path, self.enabled, self.rows, self._time = Path(out) / "log.jsonl", enabled, [], time.perf_counter
         self.t0 = self._time()
 
     def event(self, **fields) -> None:
-        import json
         if self.enabled:
             with open(self.path, "a") as f:
                 f.write(json.dumps(fields) + "\n")
 
     def stage(self, name: str, **info):
-        import contextlib
-
         @contextlib.contextmanager
         def run():
             t = self._time()
@@ -190,7 +191,6 @@ class StageLog:
 def keep_metrics_until(path: Path, step: int) -> None:
     """Rewrite ``metrics.jsonl`` (atomically) without the lines logged after ``step``, so a
     resumed run's log has each step once."""
-    import json
     path = Path(path)
     if not path.exists():
         return
@@ -209,9 +209,6 @@ def keep_metrics_until(path: Path, step: int) -> None:
 def setup_distributed(device: str, batch_size: int) -> tuple[bool, int, int]:
     """DDP when torchrun's environment is set (gloo on CPU, nccl on CUDA, one device per local
     rank): ``(ddp, rank, world)``; the global batch must split evenly across the processes."""
-    import os
-
-    import torch.distributed as dist
     if not ("RANK" in os.environ and "WORLD_SIZE" in os.environ):
         return False, 0, 1
     dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")

@@ -28,7 +28,6 @@ uses the same rules:
 """
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import os
@@ -293,7 +292,3 @@ def read_manifest(directory) -> dict:
         if sha256_file(p) != e["sha256"]:
             raise IntegrityError(f"checksum mismatch in {p} (against {d / MANIFEST}): the file is corrupted")
     return man
-
-
-def is_enospc(e: BaseException) -> bool:
-    return isinstance(e, OSError) and e.errno == errno.ENOSPC
