@@ -16,7 +16,8 @@ from cyclic import (EquivariantLinear, GroupPool, Rep, RegularLayerNorm, Regular
                     patch_centers, rotate_all, rotate_image)
 
 __all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens",
-           "patch_position_features", "POSITION_REP", "SpatialKeypoints", "RegularSpatialKeypoints"]
+           "patch_position_features", "POSITION_REP", "SpatialKeypoints", "RegularSpatialKeypoints",
+           "GroundedTokenGate", "aligned_invariant"]
 
 #: representation of :func:`patch_position_features` (per token, in vector order)
 POSITION_REP = "1xR1 + 1xR2 + 1xR3 + 4x0"
@@ -128,6 +129,17 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
     return z_eq, z_inv
 
 
+def aligned_invariant(z_eq: torch.Tensor, u: int) -> torch.Tensor:
+    """The group-pooled aligned tokens of :func:`frame_average`: ``(B, N, D*u) -> (B, N, D)``,
+    ``u * mean_k z_eq[b, i, d, k] = mean_h f(h.x)[tau~(h)(i), d]`` -- for every token the mean of
+    the ViT features of the same patch of the table seen in the u rotated images.  Invariant
+    per token and permuted by the grid, ``aligned_invariant(A(g) z_eq) = tau(g) aligned_invariant(z_eq)``
+    (a regular field's slot mean is invariant), exactly where z_eq is equivariant."""
+    if z_eq.shape[-1] % u:
+        raise ValueError(f"aligned_invariant: width {z_eq.shape[-1]} is not a multiple of u={u}")
+    return z_eq.unflatten(-1, (-1, u)).mean(-1) * u
+
+
 class ResidualMLP(nn.Module):
     """``x + W2 gelu(W1 x)`` (W2 zero-initialised: starts as the identity, so the frozen fusion
     first sees the frame-averaged tokens it was pretrained on).  ``(..., d_in) -> (..., d_out)``
@@ -207,23 +219,36 @@ class EquiPerceptor(nn.Module):
     """EquiPerceptor: frame-averaged ViT streams -> projectors -> frozen fusion -> adapter.
 
     ``forward(z_eq (B, N, D*u), z_inv (B, N, D), wrist (B, Nw, Dv), lang_ids (B, L), lang_mask
-    (B, L)) -> (eq (B, N, C*u), inv (B, M, inv_dim), inv_valid (B, M))`` with
-    ``M = N + Nw + L``.  z_eq / z_inv come from :func:`frame_average` (cacheable: they depend on
-    the frozen ViT only).  psi_inv: :class:`ResidualMLP` D -> fusion width (trainable; its
-    output goes through the frozen fusion transformer with the wrist and language tokens to give
-    z_ctx); psi_eq: ``EquivariantLinear(D x reg -> C x reg)`` (trainable).
+    (B, L)) -> (eq (B, N, C*u), inv (B, M, inv_dim), inv_valid (B, M), z_ctx (B, M, Dc))`` with
+    ``M = N + Nw + L``; ``z_ctx`` is the frozen fusion's output before the adapter.  z_eq / z_inv
+    come from :func:`frame_average` (cacheable: they depend on the frozen ViT only).  psi_inv:
+    :class:`ResidualMLP` D -> fusion width (trainable; its output goes through the frozen fusion
+    transformer with the wrist and language tokens to give z_ctx); psi_eq: ``EquivariantLinear(D
+    x reg -> C x reg)`` (trainable).
+
+    The fusion's visual input is psi_inv of ``z_inv`` (the paper's Eq. fa_inv: token i averages
+    the tokens at grid position i of the u rotated images -- u different places of the table, so
+    it is invariant but localises nothing), or with ``aligned_context=True`` (beyond the paper)
+    psi_inv of :func:`aligned_invariant`: token i averages the u views of the SAME patch.  The
+    fusion has no positions of its own, so its output rows then permute with the grid,
+    ``z_ctx(g.x)[:N] = tau(g) z_ctx(x)[:N]``, and every row has attended to the instruction:
+    a language-grounded invariant token field that localises (what :class:`models.policy.Policy`'s
+    ``grounding="fused"`` reads).  The actor reads the invariant context as a set, so either
+    choice keeps its equivariance.
     """
 
-    def __init__(self, backbone, u: int, fields: int, inv_dim: int | None = None):
+    def __init__(self, backbone, u: int, fields: int, inv_dim: int | None = None, aligned_context: bool = False):
         super().__init__()
         self.u, self.fields, self.D, self.n = u, fields, backbone.vit_dim, backbone.grid
+        self.aligned_context = bool(aligned_context)
         self.inv_dim = inv_dim or backbone.dim
         self.psi_inv = ResidualMLP(self.D, backbone.dim)
         self.psi_eq = EquivariantLinear(Rep.regular(u, self.D), Rep.regular(u, fields))
         self.adapter = EquivariantAdapter(fields, u, backbone.dim, self.inv_dim)
 
     def forward(self, backbone, z_eq, z_inv, wrist, lang_ids, lang_mask):
-        z_ctx = backbone.fuse(self.psi_inv(z_inv), wrist, lang_ids, lang_mask)
+        vis = aligned_invariant(z_eq, self.u) if self.aligned_context else z_inv
+        z_ctx = backbone.fuse(self.psi_inv(vis), wrist, lang_ids, lang_mask)
         B, M, _ = z_ctx.shape
         nv = z_inv.shape[1] + wrist.shape[1]
         dev = z_ctx.device
@@ -231,7 +256,7 @@ class EquiPerceptor(nn.Module):
         lang[:, nv:] = True
         valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), lang_mask.bool()], 1)
         eq, inv = self.adapter(self.psi_eq(z_eq), z_ctx, lang, valid)
-        return eq, inv, valid
+        return eq, inv, valid, z_ctx
 
 
 class SpatialKeypoints(nn.Module):
@@ -292,3 +317,37 @@ class RegularSpatialKeypoints(nn.Module):
         p = torch.einsum("bnku,nc->bkuc", l.softmax(dim=1), self.pos)  # (B, K, u, 2)
         q = torch.einsum("udc,bkuc->bkdu", self.rot, p)  # (B, K, 2, u)
         return q.flatten(1)
+
+
+class GroundedTokenGate(nn.Module):
+    """Per-token, language-conditioned gate on the equivariant tokens (beyond the paper).
+
+    ``forward(eq (B, N, C*u) regular, grounded (B, N, Dc) invariant) -> (B, N, C*u)``:
+    ``eq_i * (2 sigmoid(W grounded_i + b) (x) 1_G)``, one scalar per token and field, tiled over
+    the u group slots (field-major layout, as the adapter's alpha).  ``grounded`` is the frozen
+    fusion's output for the frame-averaged visual tokens (:class:`EquiPerceptor`'s ``z_ctx[:,
+    :N]``): every row has attended to the instruction, so the gate can open on the tokens of the
+    object the instruction names and close elsewhere -- token by token, where the paper's
+    adapter has only global language summaries.
+
+    Equivariance: under ``A(g) = tau(g) (x) rho_reg(g)`` the invariant rows permute,
+    ``grounded' = tau(g) grounded`` (the fusion has no positions of its own, so it commutes with a
+    permutation of the visual tokens), so the gate of token tau(g)(i) is the gate of token i, a
+    scalar per field; a scalar times a regular field commutes with rho_reg(g).  Exact wherever
+    tau is (C_4; every quarter turn with ``reassignment="consistent"``).  W and b start at zero:
+    the gate starts as the identity (2 sigmoid(0) = 1).
+    """
+
+    def __init__(self, ctx_dim: int, fields: int, u: int):
+        super().__init__()
+        self.fields, self.u = fields, u
+        self.W = nn.Linear(ctx_dim, fields)
+        nn.init.zeros_(self.W.weight)
+        nn.init.zeros_(self.W.bias)
+
+    def forward(self, eq, grounded):
+        if eq.shape[:-1] != grounded.shape[:-1] or eq.shape[-1] != self.fields * self.u:
+            raise ValueError(f"GroundedTokenGate expects eq (B, N, {self.fields}x{self.u}) and grounded (B, N, Dc) "
+                             f"with the same (B, N), got {tuple(eq.shape)} and {tuple(grounded.shape)}")
+        gate = 2 * torch.sigmoid(self.W(grounded))  # (B, N, C)
+        return eq * gate.repeat_interleave(self.u, dim=-1)

@@ -5,7 +5,20 @@
   (:class:`models.baseline.BaselineDiT`).
 * ``"equiactor"`` -- the same backbone path, EquiActor with invariant context (Q/K trivial, V regular).
 * ``"equivla"``   -- EquiPerceptor (token-level frame averaging, projectors, Equivariant Adapter)
-  + EquiActor with equivariant context.
+  + EquiActor with equivariant context.  ``grounding="none"`` is the paper's perception, where
+  the instruction reaches the equivariant tokens only through the adapter's gates, computed
+  from *global* language and vision summaries, and the fusion sees the paper's unaligned orbit
+  average z_inv.  ``grounding="fused"`` (beyond the paper) feeds the fusion the ALIGNED
+  frame-averaged tokens instead (:func:`models.perceptor.aligned_invariant`: each token the
+  mean of the u views of the same patch) and reads its output rows ``z_ctx[:, :N]`` (every
+  row has attended to the instruction; the rows permute with the grid under a rotation):
+  (i) :class:`models.perceptor.GroundedTokenGate` scales every token's
+  regular fields by an invariant gate of its own fused row, so the instruction selects tokens;
+  (ii) K more spatial-softmax keypoints with invariant logits from those rows,
+  ``p_c = sum_i softmax_i(l_c(z_ctx_i)) pos_i`` -- K rho_1 vectors that rotate with the scene
+  (weights permuted by tau(g), ``pos_{tau(g) i} = R(g theta) pos_i``), feeding the focus head
+  and the action head's state token.  Both exact wherever tau is (C_4; the quarter turns of
+  C_8 with ``reassignment="consistent"``).
 
 ``build_policy(variant, group_order, ...) -> Policy``.  Policy interface:
 
@@ -49,13 +62,14 @@ from .actor import ACTION_REPS, STATE_REP, EquiActor, clear_context_memos
 from .backbone import Backbone
 from .baseline import BaselineDiT
 from .normalize import Normalizer
-from .perceptor import (POSITION_REP, EquiPerceptor, RegularSpatialKeypoints, ResidualMLP, SpatialKeypoints,
-                        frame_average, patch_position_features)
+from .perceptor import (POSITION_REP, EquiPerceptor, GroundedTokenGate, RegularSpatialKeypoints, ResidualMLP,
+                        SpatialKeypoints, frame_average, patch_position_features)
 
 __all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_pretrained", "from_pretrained",
            "validate_config", "config_field"]
 
 VARIANTS = ("baseline", "equiactor", "equivla")
+GROUNDINGS = ("none", "fused")  # EquiVLA perception: the paper's, or language-grounded (PolicyConfig.grounding)
 
 
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
@@ -98,6 +112,9 @@ class PolicyConfig:
     focus_aux: bool = config_field(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
     focus_relative: bool = config_field(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
     focus_oracle: bool = config_field(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
+    grounding: str = config_field("none", "EquiVLA's language grounding: none (the paper's perception) | fused "
+                                  "(beyond the paper: spatial-softmax keypoints of the frame-averaged FUSED tokens "
+                                  "and a per-token language gate on the equivariant tokens; models.policy docstring)")
     reassignment: str = config_field("consistent", "EquiVLA's token reassignment tau~: consistent (ties broken once per "
                                            "quarter-turn orbit: exact on quarter turns) | paper (independent argmin)")
 
@@ -112,6 +129,9 @@ class PolicyConfig:
         if self.fields % self.heads:
             raise ValueError(f"heads={self.heads} must divide fields={self.fields} "
                              f"(each attention head owns whole regular fields)")
+        if self.grounding != "none" and self.variant != "equivla":
+            raise ValueError(f"grounding={self.grounding!r} is an EquiVLA perception; variant {self.variant!r} "
+                             f"needs grounding='none'")
         if self.focus_oracle and not self.focus_relative:
             raise ValueError("focus_oracle needs focus_relative (it replaces the prediction that feature uses)")
         if self.focus_relative and not self.focus_aux:
@@ -161,7 +181,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
-    "reassignment": ("choice", ("consistent", "paper")),
+    "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", GROUNDINGS),
 }
 
 
@@ -238,13 +258,19 @@ class Policy(nn.Module):
         # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
         # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
         # as their tokens are)
-        self.keypoint_rep = Rep((f"{2 * K}xreg" if c.variant == "equivla" else f"{K}xR1"), self.u) if K else None
+        # grounding="fused" adds K rho_1 keypoints of the fused frame-averaged tokens (invariant
+        # logits, so exactly equivariant positions where tau is exact)
+        kp_rep = f"{2 * K}xreg" + (f" + {K}xR1" if c.grounding == "fused" else "") if c.variant == "equivla" else f"{K}xR1"
+        self.keypoint_rep = Rep(kp_rep, self.u) if K else None
         # what the action head's state token receives: the keypoints, and with focus_relative the
         # two predicted focus points relative to the gripper (2 more rho_1 vectors)
         head_extra = (str(self.keypoint_rep) + (" + 2xR1" if c.focus_relative else "")) if K else None
         if c.variant == "equivla":
-            self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None)
+            self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None,
+                                           aligned_context=c.grounding == "fused")
             self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n) if K else None
+            self.token_gate = GroundedTokenGate(Dc, c.fields, self.u) if c.grounding == "fused" else None
+            self.ground_keypoints = SpatialKeypoints(Dc, K, n) if (K and c.grounding == "fused") else None
             self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
                                    context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim,
                                    extra_rep=head_extra, **common)
@@ -340,8 +366,14 @@ class Policy(nn.Module):
         ids, mask = self.backbone.encode_text(list(instruction))
         ids, mask = ids.to(dev), mask.to(dev)
         if self.variant == "equivla":
-            eq, inv, valid = self.perceptor(self.backbone, features["z_eq"], features["z_inv"], features["wrist"], ids, mask)
+            eq, inv, valid, z_ctx = self.perceptor(self.backbone, features["z_eq"], features["z_inv"], features["wrist"],
+                                                   ids, mask)
+            grounded = z_ctx[:, :eq.shape[1]]  # fused frame-averaged visual tokens: invariant rows, permuted by tau(g)
+            if self.token_gate is not None:
+                eq = self.token_gate(eq, grounded)
             extra = self.keypoint_head(eq) if self.keypoint_head is not None else None
+            if self.ground_keypoints is not None:
+                extra = torch.cat([extra, self.ground_keypoints(grounded)], dim=-1)
             if self.config.context_pos:
                 eq = eq + self.ctx_pos(self._pos_feats)[None]
             return eq, None, inv, valid, extra
