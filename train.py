@@ -46,6 +46,9 @@ class Config:
     tasks: str = config_field("place", "comma-separated task names, or 'all' (place, pick_place, stack, align)")
     data_fraction: float = config_field(1.0, "fraction of the demos of each task used (sample-efficiency runs), in (0, 1]")
     episodes: int = config_field(100, "demonstrations collected per task when missing")
+    recovery_episodes: int = config_field(0, "recovery demonstrations per task (a deliberate first miss, only the "
+                                          "regrasp recorded: sim.experts.run_episode), in DATA_DIR/<task>-<control>"
+                                          "[-narrow]-recovery, scene seeds sim.RECOVERY_SEED_BASE+ (0 = none)")
     data_dir: str = config_field("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
     backbone: str = config_field("checkpoints/backbone-scenes.safetensors", "frozen backbone weights (pretrained there if missing)")
     pretrain_steps: int = config_field(1000, "backbone pretraining steps (when the backbone is missing)")
@@ -109,7 +112,7 @@ class Config:
 
 
 TRAIN_RULES = {
-    "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)), "data_dir": ("str", None),
+    "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)), "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
@@ -214,21 +217,27 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     kw = cfg.scene_kwargs()
     dirs = []
     for t in tasks:
-        d = Path(cfg.data_dir) / f"{t}-{cfg.policy.control}{'-narrow' if cfg.narrow else ''}"
-        dirs.append(d)
-        if is_main():
+        base = Path(cfg.data_dir) / f"{t}-{cfg.policy.control}{'-narrow' if cfg.narrow else ''}"
+        parts = [(base, cfg.episodes, False, 0)]
+        if cfg.recovery_episodes:
+            parts.append((Path(f"{base}-recovery"), cfg.recovery_episodes, True, sim.RECOVERY_SEED_BASE))
+        for d, n, recovery, seed_start in parts:
+            dirs.append(d)
+            if not is_main():
+                continue
             have = 0
             if (d / "index.json").exists():
                 index = sim.data.read_index(d)
-                have = len(index["episodes"])
+                have = len(index["episodes"]) + len(index["failed_seeds"])
                 old = dict(index.get("env_kwargs") or {})
                 old.setdefault("start_radius", 0.0)  # datasets from before the option started at the centre
                 if old != kw:
                     raise SystemExit(f"dataset {d} was collected with scene settings {old}, this run asks for "
                                      f"{kw}: pass --data-dir elsewhere to collect a matching one")
-            if have < cfg.episodes:
-                log(f"collecting {cfg.episodes} demos of {t} into {d} ...")
-                summary = collect(t, cfg.episodes, d, control=cfg.policy.control, env_kwargs=kw)
+            if have < n:
+                log(f"collecting {n} {'recovery ' if recovery else ''}demos of {t} into {d} ...")
+                summary = collect(t, n, d, control=cfg.policy.control, env_kwargs=kw, recovery=recovery,
+                                  seed_start=seed_start)
                 log(json.dumps(summary))
     if dist.is_initialized():
         dist.barrier()

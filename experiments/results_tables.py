@@ -192,6 +192,29 @@ def _table_absolute(d: Path) -> None:
               f"{train_time(f'place-abs-{v}-s0')} |")
 
 
+GROUNDING = (("paper", "EquiVLA, the paper's perception (`--grounding none`)"),
+             ("grounded", "EquiVLA, language-grounded perception (`--grounding fused`)"))
+
+
+def _table_grounded(d: Path) -> None:
+    """Table 1e: the main job's configuration (absolute control) with the paper's and the
+    grounded EquiVLA perception, two training seeds, validation and evaluation scenes."""
+    print("\n### 1e. The main job: EquiVLA on `place`, absolute control, the paper's against the grounded "
+          "perception (50 episodes per cell; Wilson 95% CI)\n")
+    runs = [(k, name, s) for k, name in GROUNDING for s in (0, 1)]
+    if not any(load(d, f"success-main-{k}-s{s}.json") for k, _, s in runs):
+        print("(not produced yet)")
+        return
+    print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
+          "|---|---|---|---|---|")
+    for k, name, s in runs:
+        print(f"| {name} | {s} | {cell(success_of(d, f'main-{k}-s{s}-validation'))} | "
+              f"{cell(success_of(d, f'main-{k}-s{s}'))} | {train_time(f'main-{k}-s{s}')} |")
+    for k, name in GROUNDING:
+        print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
+              f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
+
+
 def _table_language(d: Path) -> None:
     """Table 1d: the language ablation on ``place`` (and the garbled-instruction era's runs)."""
     old = d / "v3-garbled"
@@ -254,6 +277,7 @@ def main():
     _table_place(d)
     _table_all_tasks(d, ("place", "pick_place", "stack", "align"))
     _table_absolute(d)
+    _table_grounded(d)
     _table_language(d)
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))

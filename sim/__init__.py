@@ -10,7 +10,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as _gym  # noqa: E402
 
-from .env import (ACTION_REPS, EVAL_SEED_BASE, STATE_REP, TASK_SPECS, TASKS,  # noqa: E402,F401
+from .env import (ACTION_REPS, EVAL_SEED_BASE, RECOVERY_SEED_BASE, STATE_REP, TASK_SPECS, TASKS,  # noqa: E402,F401
                   TRAIN_SEED_MAX, TabletopEnv, make_vec_env, rotate_state, task_spec,
                   wrap_angle, rot2)
 from .experts import Expert, make_expert, run_episode  # noqa: E402,F401
@@ -21,5 +21,5 @@ for _spec in TASK_SPECS.values():
         _gym.register(id=_spec.gym_id, entry_point="sim.env:TabletopEnv",
                       kwargs={"task": _spec.name}, max_episode_steps=None)
 
-__all__ = ["TASKS", "STATE_REP", "ACTION_REPS", "EVAL_SEED_BASE", "TRAIN_SEED_MAX",
+__all__ = ["TASKS", "STATE_REP", "ACTION_REPS", "EVAL_SEED_BASE", "RECOVERY_SEED_BASE", "TRAIN_SEED_MAX",
            "TabletopEnv", "make_vec_env", "rotate_state", "task_spec", "make_expert", "Expert", "run_episode"]

@@ -117,12 +117,16 @@ def check_collect_args(task, episodes, control="relative", image_size=64, worker
 # ----------------------------------------------------------------------------- workers
 
 
-def _init(task, control, image_size, env_kwargs=None):
+_RECOVERY = False
+
+
+def _init(task, control, image_size, env_kwargs=None, recovery=False):
     """Create this process's env.  An exception here is kept and raised by the first
     :func:`_run` (a raising Pool initializer would make multiprocessing respawn workers forever)."""
-    global _ENV, _INIT_ERROR
+    global _ENV, _INIT_ERROR, _RECOVERY
     os.environ.setdefault("MUJOCO_GL", "egl")
     _close_env()
+    _RECOVERY = bool(recovery)
     try:
         from .env import TabletopEnv
         _ENV = TabletopEnv(task, control=control, image_size=image_size, **(env_kwargs or {}))
@@ -141,7 +145,7 @@ def _run(seed):
     from .experts import run_episode
     if _ENV is None:
         raise RuntimeError(f"the collection worker could not create its env: {_INIT_ERROR or 'not initialised'}")
-    return run_episode(_ENV, seed)
+    return run_episode(_ENV, seed, recovery=_RECOVERY)
 
 
 # ----------------------------------------------------------------------------- collection
@@ -181,7 +185,7 @@ def _finish_collection(pool, ok: bool, bar, writer) -> None:
 
 
 def _collect_seeds(writer, todo: list, workers: int, task: str, control: str, image_size: int,
-                   env_kwargs: dict, progress: bool) -> int:
+                   env_kwargs: dict, progress: bool, recovery: bool = False) -> int:
     """Run the expert on the seeds ``todo`` (in this process when ``workers == 1`` or there is
     at most one seed, else in a spawn pool) and add every episode to ``writer``; returns the
     number of env steps taken."""
@@ -191,11 +195,11 @@ def _collect_seeds(writer, todo: list, workers: int, task: str, control: str, im
     ok = False
     try:
         if workers == 1 or len(todo) <= 1:
-            _init(task, control, image_size, env_kwargs)
+            _init(task, control, image_size, env_kwargs, recovery)
             it = map(_run, todo)
         else:
             pool = mp.get_context("spawn").Pool(workers, initializer=_init,
-                                                initargs=(task, control, image_size, env_kwargs))
+                                                initargs=(task, control, image_size, env_kwargs, recovery))
             it = pool.imap(_run, todo, chunksize=1)
         for ep in it:
             writer.add(ep)
@@ -225,7 +229,7 @@ def _collect_summary(idx: dict, task: str, new_episodes: int, steps: int, dt: fl
 
 
 def collect(task, episodes, out, control="relative", image_size=64, workers=None,
-            seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None) -> dict:
+            seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None, recovery=False) -> dict:
     """Collect demos into ``out``; returns the summary dict (see module docstring).
 
     ``env_kwargs`` go to ``TabletopEnv`` (e.g. ``sector``/``yaw_range`` for a narrow
@@ -233,24 +237,29 @@ def collect(task, episodes, out, control="relative", image_size=64, workers=None
     ones is refused.  Every argument is checked (``ValueError``) and ``out`` inspected
     (``sim.data.DatasetError`` for a directory that is not a dataset of ours, or one collected
     with other settings) before anything is created or collected.  A failing write raises
-    ``OSError`` naming the file (for disk full: "disk full ..."); what was committed stays."""
+    ``OSError`` naming the file (for disk full: "disk full ..."); what was committed stays.
+    ``recovery=True`` collects *recovery demonstrations* instead (``sim.experts.run_episode``:
+    a deliberate first miss, only the regrasp recorded); recorded in the index, so a dataset is
+    never resumed with the other kind."""
+    if not isinstance(recovery, bool):
+        raise ValueError(f"recovery must be True or False, got {recovery!r}")
     from .data import DemoWriter, check_resumable, inspect_dir
     from .env import CONTROL_HZ, TabletopEnv
     spec, env_kwargs = check_collect_args(task, episodes, control, image_size, workers,
                                           seed_start, episodes_per_shard, env_kwargs)
     index, _ = inspect_dir(out)
     if index is not None:
-        check_resumable(out, index, spec.name, control, image_size, env_kwargs)
+        check_resumable(out, index, spec.name, control, image_size, env_kwargs, recovery)
     # anything else the env refuses shows here, before a worker starts
     TabletopEnv(spec.name, control=control, image_size=image_size, **env_kwargs).close()
     writer = DemoWriter(out, spec.name, control, image_size, CONTROL_HZ, episodes_per_shard,
-                        env_kwargs=env_kwargs)
+                        env_kwargs=env_kwargs, recovery=recovery)
     try:
         done = writer.done_seeds
         todo = [s for s in range(seed_start, seed_start + episodes) if s not in done]
         workers = workers or max(1, min(len(os.sched_getaffinity(0)), 8))
         t0 = time.time()
-        steps = _collect_seeds(writer, todo, workers, spec.name, control, image_size, env_kwargs, progress)
+        steps = _collect_seeds(writer, todo, workers, spec.name, control, image_size, env_kwargs, progress, recovery)
         writer.flush()
         leftovers = writer.leftover_files()
     finally:
@@ -404,6 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-radius", type=float, default=None,
                    help=f"metres, in [0, {S.WORKSPACE_RADIUS}]: the gripper starts above a random point "
                         f"of this disk (default: sim.env.START_RADIUS = {START_RADIUS})")
+    p.add_argument("--recovery", action="store_true",
+                   help="collect recovery demonstrations (a deliberate first miss; only the regrasp "
+                        "is recorded: sim.experts.run_episode; default: ordinary demonstrations)")
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary on stdout (default: a one-line text summary)")
     return p
@@ -421,12 +433,12 @@ def main(argv=None):
                                        a.seed_start, a.episodes_per_shard, kw)
         index, _ = inspect_dir(a.out)
         if index is not None:
-            check_resumable(a.out, index, spec.name, a.control, a.image_size, rec)
+            check_resumable(a.out, index, spec.name, a.control, a.image_size, rec, a.recovery)
     except (ValueError, DatasetError) as e:
         p.error(str(e))
     try:
         s = collect(a.task, a.episodes, a.out, a.control, a.image_size, a.workers, a.seed_start,
-                    a.episodes_per_shard, progress=True, env_kwargs=kw)
+                    a.episodes_per_shard, progress=True, env_kwargs=kw, recovery=a.recovery)
     except OSError as e:  # a failed write (disk full, ...) or a corrupted dataset file
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         raise SystemExit(1)

@@ -323,11 +323,13 @@ def inspect_dir(root) -> tuple[dict | None, list[str]]:
 
 
 def check_resumable(root, index: dict, task: str, control: str, image_size: int,
-                    env_kwargs: dict | None) -> None:
-    """Raise ``DatasetError`` unless ``index`` was collected with these settings."""
+                    env_kwargs: dict | None, recovery: bool = False) -> None:
+    """Raise ``DatasetError`` unless ``index`` was collected with these settings (an index
+    without ``recovery`` holds ordinary demonstrations)."""
+    defaults = {"env_kwargs": {}, "recovery": False}
     for k, v in (("task", task), ("control", control), ("image_size", image_size),
-                 ("env_kwargs", env_kwargs or {})):
-        have = index.get(k, {} if k == "env_kwargs" else None)
+                 ("env_kwargs", env_kwargs or {}), ("recovery", bool(recovery))):
+        have = index.get(k, defaults.get(k))
         if have != v:
             raise DatasetError(f"cannot resume {Path(root) / INDEX}: it has {k}={have!r}, "
                                f"requested {v!r}")
@@ -347,7 +349,7 @@ class DemoWriter:
     _lock_fd = None
 
     def __init__(self, root, task: str, control: str, image_size: int, fps: int,
-                 episodes_per_shard: int = 25, env_kwargs: dict | None = None):
+                 episodes_per_shard: int = 25, env_kwargs: dict | None = None, recovery: bool = False):
         from .env import ACTION_REPS, STATE_REP, task_spec
         if not _is_int(episodes_per_shard) or episodes_per_shard < 1:
             raise ValueError(f"episodes_per_shard must be an integer >= 1, got {episodes_per_shard!r}")
@@ -366,7 +368,7 @@ class DemoWriter:
         try:
             index, _ = inspect_dir(self.root)  # again, now that we hold the lock
             if index is not None:
-                check_resumable(self.root, index, spec.name, control, image_size, env_kwargs)
+                check_resumable(self.root, index, spec.name, control, image_size, env_kwargs, recovery)
                 self.index = index
             else:
                 self.index = {"format": FORMAT, "version": VERSION, "task": spec.name,
@@ -374,6 +376,8 @@ class DemoWriter:
                               "image_size": image_size, "state_rep": STATE_REP,
                               "action_reps": ACTION_REPS, "env_kwargs": env_kwargs or {},
                               "episodes": [], "shards": [], "failed_seeds": []}
+                if recovery:  # recovery demonstrations (sim.experts.run_episode(recovery=True))
+                    self.index["recovery"] = True
                 write_index(self.root, self.index)
         except BaseException:
             self.close()

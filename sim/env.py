@@ -59,6 +59,10 @@ from . import scene as S
 STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"
 ACTION_REPS = {"relative": "1xR1 + 3x0", "absolute": "1xR1 + 1x0 + 1xR1 + 1x0"}
 EVAL_SEED_BASE = 1_000_000
+# first scene seed of recovery demonstrations (sim.experts.run_episode(recovery=True)); the other
+# seed ranges: demonstrations 0+, backbone pretraining scenes 500,000+, held-out demonstrations
+# 900,000+, evaluation 1,000,000+
+RECOVERY_SEED_BASE = 700_000
 START_RADIUS = 0.10   # default radius of the gripper's random start disk (TabletopEnv start_radius)
 # the narrow training distribution of the rotation-generalisation experiment: objects in the
 # half disk x > 0 (sector -90..90 degrees) with yaws in -20..20 degrees (TabletopEnv sector / yaw_range)

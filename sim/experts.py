@@ -20,6 +20,12 @@ from . import scene as S
 from .env import MAX_DXY, MAX_DYAW, MAX_DZ, TabletopEnv, rot2, task_spec, wrap_angle
 
 
+#: metres (lo, hi): how far beside the object a ``miss_first`` expert plans its first grasp,
+#: along the jaws -- beyond a block's half-size plus a finger's half-length (2.5 + 1.2 cm), so
+#: the fingers close beside it
+MISS_OFFSET = (0.042, 0.055)
+
+
 def _nearest_yaw(base: float, period: float, current: float) -> float:
     """The angle in {base + k*period} nearest ``current`` (equivariant: shifts with both)."""
     k = round((current - base) / period)
@@ -36,10 +42,11 @@ class Expert:
     Use ``reset(obs, info)`` after ``env.reset`` and ``act(obs, info) -> action`` each step.
     """
 
-    def __init__(self, task: str, control: str = "relative", seed: int | None = None):
+    def __init__(self, task: str, control: str = "relative", seed: int | None = None, miss_first: bool = False):
         self.spec = task_spec(task)
         self.control = control
         self.seed = seed
+        self.miss_first = bool(miss_first)
 
     # ------------------------------------------------------------------
     def reset(self, obs, info):
@@ -57,6 +64,14 @@ class Expert:
         self.retries = 0
         self.offset = None
         self.held_dyaw = 0.0
+        # miss_first (recovery demonstrations): the first grasp is planned MISS_OFFSET beside the
+        # object along the jaws (the gripper's x axis, across the closing direction), so the
+        # fingers close on air; the regrasp logic of _lift then shows the recovery.  Drawn after
+        # every other draw: the rest of the episode's noise is that of the same seed without it.
+        self.miss_offset = None
+        if self.miss_first:
+            d, side = float(rng.uniform(*MISS_OFFSET)), float(rng.choice([-1.0, 1.0]))
+            self.miss_offset = np.array([side * d, 0.0])
         self._plan_grasp(obs, info)
 
     # ------------------------------------------------------------------ helpers
@@ -79,6 +94,8 @@ class Expert:
             xy = p[:2] + rot2(yaw) @ (self.grasp_eps * np.array([2.0, 0.5]))
         half = S.BLOCK_HALF if kind == "block" else S.BAR_HALF[2]
         self.grasp_z = max(p[2] + 0.005, S.Z_MIN) if kind == "block" else S.Z_MIN
+        if self.miss_offset is not None and self.retries == 0:  # in the gripper's frame: rotates with the scene
+            xy = xy + rot2(self.grasp_yaw) @ self.miss_offset
         self.grasp_xy = xy
         self.obj_half = half
 
@@ -205,7 +222,7 @@ def make_expert(task: str, control: str = "relative", seed: int | None = None) -
 
 
 def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, options=None,
-                record: bool = True) -> dict:
+                record: bool = True, recovery: bool = False) -> dict:
     """Run the expert for one episode of ``env`` reset with ``seed``.
 
     Returns a dict with ``success`` (bool), ``physics_error`` (bool), ``length`` (T) and, if
@@ -213,11 +230,19 @@ def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, opt
     (T, H, W, 3) uint8, ``state`` (T, 6), ``actions_relative`` (T, 5) and ``actions_absolute``
     (T, 6) (the executed commands), ``focus_xy`` (T, 2, 2), ``object_pos`` (T, K, 3),
     ``object_yaw`` (T, K), plus ``instruction`` (str).
+
+    ``recovery=True`` makes a *recovery demonstration*: the expert misses its first grasp on
+    purpose (``Expert(miss_first=True)``), lifts, finds the object still on the table, opens and
+    regrasps.  Only the part from that moment on is returned (the recorded arrays start at the
+    step where the regrasp begins: the gripper at carry height, closed on nothing), so a policy
+    learns the recovery and never the deliberate miss; ``start`` is that step.  An episode in
+    which the first grasp held anyway counts as not successful (no recovery to show).
     """
     env = env.unwrapped
     obs, info = env.reset(seed=seed, options=options)
-    expert = make_expert(env.task, env.control, seed if expert_seed is None else expert_seed)
+    expert = Expert(env.task, env.control, seed if expert_seed is None else expert_seed, miss_first=recovery)
     expert.reset(obs, info)
+    start = None
     keys = ("top", "wrist", "state", "actions_relative", "actions_absolute", "focus_xy",
             "object_pos", "object_yaw")
     buf = {k: [] for k in keys}
@@ -225,6 +250,8 @@ def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, opt
     T = 0
     while True:
         a = expert.act(obs, info)
+        if start is None and expert.retries > 0:
+            start = T  # the regrasp begins with this step's action
         if record:
             buf["top"].append(obs["top"]); buf["wrist"].append(obs["wrist"])
             buf["state"].append(obs["state"]); buf["focus_xy"].append(info["focus_xy"])
@@ -237,9 +264,15 @@ def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, opt
         if term or trunc:
             success, err = bool(info["success"]), bool(info["physics_error"])
             break
-    out = {"success": success, "physics_error": err, "length": T,
+    t0 = 0
+    if recovery:
+        success = success and start is not None
+        t0 = start if start is not None else 0
+    out = {"success": success, "physics_error": err, "length": T - t0,
            "instruction": env.instruction, "seed": int(seed)}
+    if recovery:
+        out["start"] = int(t0)
     if record:
         for k in keys:
-            out[k] = np.stack(buf[k])
+            out[k] = np.stack(buf[k][t0:])
     return out

@@ -1,0 +1,86 @@
+"""Recovery demonstrations (issue 20): a deliberate first miss, only the regrasp recorded.
+
+Closed-loop failures of trained policies were missed grasps followed by hovering with closed
+fingers (``experiments.diagnostics.trace_episode``): the demonstrations never showed a miss.
+"""
+import math
+
+import numpy as np
+import pytest
+
+import sim
+from sim import scene as S
+from sim.data import DatasetError, DemoDataset, read_index
+from sim.env import rot2
+from sim.experts import MISS_OFFSET
+
+
+@pytest.mark.parametrize("task", ["place", "pick_place", "stack"])
+def test_recovery_episode_starts_closed_on_nothing_and_succeeds(task):
+    env = sim.TabletopEnv(task, control="absolute", start_radius=0.1)
+    for seed in (sim.RECOVERY_SEED_BASE, sim.RECOVERY_SEED_BASE + 1):
+        full = sim.run_episode(env, seed, record=True)
+        ep = sim.run_episode(env, seed, record=True, recovery=True)
+        assert ep["success"] and ep["start"] > 0
+        assert ep["length"] == len(ep["actions_absolute"]) == len(ep["state"]) == len(ep["top"])
+        s0 = ep["state"][0]
+        assert s0[5] < 0.01                                   # fingers closed on nothing
+        assert s0[2] > 0.1                                    # at carry height, after the lift
+        mover = env.spec_task.mover
+        assert ep["object_pos"][0, mover, 2] < S.BLOCK_HALF + 0.01  # the object is still on the table
+        assert ep["actions_absolute"][0, 5] < 0                  # the first recorded action opens
+        # without the miss the same seed needs no regrasp
+        assert full["success"] and full["length"] < ep["start"] + ep["length"]
+
+
+def test_first_grasp_is_planned_beside_the_object_along_the_jaws():
+    env = sim.TabletopEnv("place")
+    obs, info = env.reset(seed=3)
+    e = sim.Expert("place", seed=3, miss_first=True)
+    e.reset(obs, info)
+    p = np.asarray(info["object_pos"][0][:2], np.float64)
+    d = e.grasp_xy - p
+    jaw = rot2(e.grasp_yaw) @ np.array([1.0, 0.0])
+    assert MISS_OFFSET[0] - 0.005 <= abs(float(d @ jaw)) <= MISS_OFFSET[1] + 0.005
+    assert abs(float(d @ (rot2(math.pi / 2) @ jaw))) < 0.006  # across the jaws: only the usual noise
+
+
+@pytest.mark.parametrize("theta", [math.pi / 2, math.radians(37)])
+def test_recovery_demonstrations_are_equivariant(theta):
+    env = sim.TabletopEnv("place", control="absolute")
+    a0 = sim.run_episode(env, 11, record=True, recovery=True)
+    a1 = sim.run_episode(env, 11, options={"rotation": theta}, record=True, recovery=True)
+    assert a0["start"] == a1["start"]
+    n = min(20, a0["length"], a1["length"])
+    R = rot2(theta)
+    ab0, ab1 = a0["actions_absolute"][:n], a1["actions_absolute"][:n]
+    np.testing.assert_allclose(ab1[:, :2], ab0[:, :2] @ R.T, atol=1e-4)
+    np.testing.assert_allclose(ab1[:, 3:5], ab0[:, 3:5] @ R.T, atol=1e-4)
+    np.testing.assert_allclose(ab1[:, [2, 5]], ab0[:, [2, 5]], atol=1e-4)
+
+
+def test_recovery_dataset_is_recorded_and_never_mixed(tmp_path):
+    root = tmp_path / "place-absolute-recovery"
+    s = sim.collect.collect("place", 2, root, control="absolute", workers=1, progress=False, recovery=True,
+                            seed_start=sim.RECOVERY_SEED_BASE)
+    assert s["demos"] == 2
+    assert read_index(root)["recovery"] is True
+    ds = DemoDataset([str(root)], horizon=4)
+    assert len(ds) > 0
+    with pytest.raises(DatasetError, match="recovery"):
+        sim.collect.collect("place", 3, root, control="absolute", workers=1, progress=False)
+    plain = tmp_path / "place-absolute"
+    sim.collect.collect("place", 1, plain, control="absolute", workers=1, progress=False)
+    assert "recovery" not in read_index(plain)
+    with pytest.raises(DatasetError, match="recovery"):
+        sim.collect.collect("place", 2, plain, control="absolute", workers=1, progress=False, recovery=True)
+    with pytest.raises(ValueError, match="recovery"):
+        sim.collect.collect("place", 1, tmp_path / "x", recovery="yes")
+
+
+def test_train_config_checks_recovery_episodes():
+    from scripts import load_script
+    train = load_script("train.py")
+    with pytest.raises((ValueError, SystemExit)):
+        train.parse_args(["--recovery-episodes", "-1"])
+    assert train.parse_args(["--recovery-episodes", "7"]).recovery_episodes == 7
