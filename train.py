@@ -46,7 +46,7 @@ class Config:
     tasks: str = config_field("place", "comma-separated task names, or 'all' (place, pick_place, stack, align)")
     data_fraction: float = config_field(1.0, "fraction of the demos of each task used (sample-efficiency runs), in (0, 1]")
     episodes: int = config_field(100, "demonstrations collected per task when missing")
-    recovery_episodes: int = config_field(0, "recovery demonstrations per task (a deliberate first miss, only the "
+    recovery_episodes: int = config_field(50, "recovery demonstrations per task (a deliberate first miss, only the "
                                           "regrasp recorded: sim.experts.run_episode), in DATA_DIR/<task>-<control>"
                                           "[-narrow]-recovery, scene seeds sim.RECOVERY_SEED_BASE+ (0 = none)")
     data_dir: str = config_field("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
@@ -208,6 +208,18 @@ def log(*a):
 # ----------------------------------------------------------------------------- data
 
 
+def dataset_parts(cfg: Config, task: str) -> list[tuple[Path, int, bool, int]]:
+    """``(directory, episodes, recovery, first seed)`` of the datasets of one task: the
+    demonstrations in DATA_DIR/<task>-<control>[-narrow], and with ``recovery_episodes`` the
+    recovery demonstrations in the same name + ``-recovery``."""
+    import sim
+    base = Path(cfg.data_dir) / f"{task}-{cfg.policy.control}{'-narrow' if cfg.narrow else ''}"
+    parts = [(base, cfg.episodes, False, 0)]
+    if cfg.recovery_episodes:
+        parts.append((Path(f"{base}-recovery"), cfg.recovery_episodes, True, sim.RECOVERY_SEED_BASE))
+    return parts
+
+
 def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     """Dataset directories, one per task; collected with the scripted expert if missing.
     An existing dataset drawn from other scenes (sector, yaws, gripper start) is refused."""
@@ -217,11 +229,7 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     kw = cfg.scene_kwargs()
     dirs = []
     for t in tasks:
-        base = Path(cfg.data_dir) / f"{t}-{cfg.policy.control}{'-narrow' if cfg.narrow else ''}"
-        parts = [(base, cfg.episodes, False, 0)]
-        if cfg.recovery_episodes:
-            parts.append((Path(f"{base}-recovery"), cfg.recovery_episodes, True, sim.RECOVERY_SEED_BASE))
-        for d, n, recovery, seed_start in parts:
+        for d, n, recovery, seed_start in dataset_parts(cfg, t):
             dirs.append(d)
             if not is_main():
                 continue
@@ -254,11 +262,13 @@ def data_digest(dirs) -> str:
     return h.hexdigest()
 
 
-def ensure_backbone(cfg: Config, dataset):
-    """Load the frozen backbone (digest verified), pretraining it the first time on the demo
-    frames plus ``pretrain_scenes`` single-frame full-circle scenes per task with the gripper
-    anywhere (``sim.collect.scene_frames``, seeds 500000+), so that grounding finds the objects
-    rather than the gripper (the demos' gripper sits on the object in most frames)."""
+def ensure_backbone(cfg: Config):
+    """Load the frozen backbone (digest verified), pretraining it the first time on the frames
+    of the (ordinary, not recovery) demonstrations plus ``pretrain_scenes`` single-frame
+    full-circle scenes per task with the gripper anywhere (``sim.collect.scene_frames``, seeds
+    500000+), so that grounding finds the objects rather than the gripper (the demos' gripper
+    sits on the object in most frames)."""
+    import sim
     from models.backbone import Backbone
     from models.pretrain import pretrain_backbone
     from sim.collect import pretraining_frames
@@ -267,6 +277,9 @@ def ensure_backbone(cfg: Config, dataset):
     if is_main() and not path.exists():
         log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
         t0 = time.time()
+        demos = [str(d) for t in cfg.task_list() for d, _, recovery, _ in dataset_parts(cfg, t) if not recovery]
+        dataset = sim.data.DemoDataset(demos, horizon=cfg.policy.horizon, control=cfg.policy.control,
+                                       data_fraction=cfg.data_fraction)
         frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
         log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
         bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log)
@@ -350,7 +363,7 @@ def resume_or_build(cfg: Config, dataset, digest: str, device):
     if got is None:
         if cfg.resume:
             raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")
-        backbone = ensure_backbone(cfg, dataset)
+        backbone = ensure_backbone(cfg)
         policy = Policy(dataclasses.replace(cfg.policy, backbone=backbone.config()), backbone)
         policy.fit_normalizer(dataset.state, dataset.actions)
         return policy, None, 0

@@ -18,7 +18,10 @@
 # task (10 per angle for the sweeps) on evaluation scenes (seeds 1e6+), noise seed 0.
 set -u
 cd "$(dirname "$0")/.."
-COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0"
+# the tables before 1e used the configuration of their time: relative control, the paper's
+# perception, no recovery demonstrations (train.py's defaults since table 1e are the main job's)
+PAPER_ERA="--control relative --grounding none --recovery-episodes 0"
+COMMON="--tasks place --steps 2000 --lr 6e-4 --eval-episodes 0 $PAPER_ERA"
 source experiments/lib.sh   # train / result / success, resumable, timed into runs/reproduce-times.log
 
 narrow() {  # done (not retrained) once both of its result files exist
@@ -92,7 +95,7 @@ place_analyses() {  # cheap, over whatever finished
 }
 
 # ---------------------------------------------------------------- four tasks (table 1b)
-BB="--lr 6e-4 --eval-episodes 0 --backbone checkpoints/backbone-all.safetensors"
+BB="--lr 6e-4 --eval-episodes 0 --backbone checkpoints/backbone-all.safetensors $PAPER_ERA"
 tasks_setup() {
   # demos (train seeds 0-99) and held-out grounding sets (seeds 900000+), before forking
   local t0=$SECONDS
@@ -132,7 +135,23 @@ tasks_analyses() {
   done
 }
 
+# table 1e: the main job (train.py's defaults: place, absolute control, grounded perception, 50
+# recovery demonstrations) and the same with the paper's perception, two training seeds each,
+# on validation scenes (900,000+, where settings were chosen) and evaluation scenes (1,000,000+).
+# The data and backbone are the ones a clean clone's `python3 train.py` creates.
+main_one() {  # main_one KIND SEED [train.py flags]
+  local k=$1 s=$2; shift 2
+  COMMON="" train runs/main-$k-s$s --seed $s --eval-episodes 0 "$@" || return 1
+  result "$R/success-main-$k-s$s-validation.json" success --run runs/main-$k-s$s --episodes 50 --workers 1 --seed-base 900000
+  result "$R/success-main-$k-s$s.json" success --run runs/main-$k-s$s --episodes 50 --workers 1
+}
+main_job() {
+  local s
+  for s in 0 1; do main_one grounded $s; main_one paper $s --grounding none; done
+}
+
 case "${QUEUE:-all}" in
+  main) main_job ;;
   a) place_setup; queue_a ;;
   b) place_setup; queue_b ;;
   abs) place_setup; abs_a & abs_b & wait ;;
@@ -143,7 +162,7 @@ case "${QUEUE:-all}" in
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, or unset for all)" >&2; exit 2 ;;
 esac
-case "${QUEUE:-all}" in tasks*) ;; *) place_analyses ;; esac
+case "${QUEUE:-all}" in tasks*|main) ;; *) place_analyses ;; esac
 echo "done: results in $R"

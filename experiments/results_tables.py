@@ -123,7 +123,9 @@ def angle_table(d, kind, title, episodes=10, away=()):
     """Success per angle of ``{kind}-narrow-{variant}.json``, with the mean and the total count
     (``episodes`` per angle, as ``experiments/reproduce.sh`` runs them); with ``away`` given, also the
     count over the angles not in ``away`` (the orientations away from the training range)."""
-    rows = {v: load(d, f"{kind}-narrow-{v}.json") for v, _ in VARIANTS}
+    names = list(VARIANTS) + ([("grounded", "EquiVLA, grounded (the main job's configuration)")]
+                              if load(d, f"{kind}-narrow-grounded.json") else [])
+    rows = {v: load(d, f"{kind}-narrow-{v}.json") for v, _ in names}
     angles = next((list(next(iter(r["success_rate"].values())).keys()) for r in rows.values() if r), None)
     print(f"\n### {title}\n")
     if not angles:
@@ -133,7 +135,7 @@ def angle_table(d, kind, title, episodes=10, away=()):
     extra = [f"successes away from {', '.join(f'{x:g}' for x in away)} deg"] if away else []
     print("| " + " | ".join(["method"] + [f"{a} deg" for a in angles] + ["mean", "successes"] + extra) + " |")
     print("|---|" + "---|" * (len(angles) + 2 + len(extra)))
-    for v, name in VARIANTS:
+    for v, name in names:
         r = rows[v]
         if not r:
             print(f"| {name} | " + " | ".join("-" for _ in angles) + " | - | - |" + " - |" * len(extra))
@@ -213,6 +215,11 @@ def _table_grounded(d: Path) -> None:
     for k, name in GROUNDING:
         print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
               f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
+    for run, name in (("ablation-grounded-norec-s0", "ablation: grounded, no recovery demonstrations"),
+                      ("ablation-paper-norec-s0", "ablation: the paper's perception, no recovery demonstrations")):
+        if load(d, f"success-{run}-validation.json") or load(d, f"success-{run}.json"):
+            print(f"| {name} | 0 | {cell(success_of(d, f'{run}-validation'))} | {cell(success_of(d, run))} | "
+                  f"{train_time(run)} |")
 
 
 def _table_language(d: Path) -> None:
@@ -241,6 +248,14 @@ def _table_equivariance(d: Path) -> None:
                   + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + f" | {ratio} |")
     else:
         print("(not produced yet)")
+    main = [(k, load(d, f"equivariance-main-{k}-s0.json")) for k in ("paper", "grounded")]
+    if any(j for _, j in main):
+        print("\nThe main job's configuration (table 1e, seed 0):\n")
+        print("| method | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) |\n|---|---|---|")
+        for k, j in main:
+            for run, r in (j or {}).get("results", {}).items():
+                print(f"| EquiVLA, {k} (`{Path(run).name}`) | {r['mean']:.3f} +- {r['std']:.3f} | "
+                      + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + " |")
 
 
 def _table_sample_efficiency(d: Path) -> None:

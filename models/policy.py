@@ -90,7 +90,7 @@ class PolicyConfig:
     and read back verbatim (nothing is re-derived when a policy is loaded)."""
     variant: str = config_field("equivla", "policy variant: baseline | equiactor | equivla")
     group_order: int = config_field(8, "u of the rotation group C_u")
-    control: str = config_field("relative", "action parameterisation: relative | absolute")
+    control: str = config_field("absolute", "action parameterisation: relative | absolute")
     horizon: int = config_field(16, "action chunk length H")
     fields: int = config_field(16, "regular fields (width / u) of the action head")
     depth: int = config_field(4, "action-head blocks")
@@ -112,9 +112,10 @@ class PolicyConfig:
     focus_aux: bool = config_field(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
     focus_relative: bool = config_field(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
     focus_oracle: bool = config_field(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
-    grounding: str = config_field("none", "EquiVLA's language grounding: none (the paper's perception) | fused "
-                                  "(beyond the paper: spatial-softmax keypoints of the frame-averaged FUSED tokens "
-                                  "and a per-token language gate on the equivariant tokens; models.policy docstring)")
+    grounding: str = config_field("", "EquiVLA's language grounding: none (the paper's perception) | fused (beyond "
+                                  "the paper: the fusion sees the aligned frame-averaged tokens; a per-token language "
+                                  "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
+                                  "none for the other variants")
     reassignment: str = config_field("consistent", "EquiVLA's token reassignment tau~: consistent (ties broken once per "
                                            "quarter-turn orbit: exact on quarter turns) | paper (independent argmin)")
 
@@ -123,6 +124,8 @@ class PolicyConfig:
         validate_config(self, POLICY_RULES)
         if not self.action_rep:  # the control mode's own: stored explicitly from here on
             self.action_rep = ACTION_REPS[self.control]
+        if not self.grounding:  # the variant's own: stored explicitly from here on
+            self.grounding = "fused" if self.variant == "equivla" else "none"
         if self.n_action_steps > self.horizon:
             raise ValueError(f"n_action_steps={self.n_action_steps} must be <= horizon={self.horizon} "
                              f"(a chunk has only horizon actions)")
@@ -181,7 +184,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
-    "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", GROUNDINGS),
+    "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
 
@@ -619,8 +622,8 @@ def build_policy(variant: str = "equivla", group_order: int = 8, backbone=None, 
 
     >>> p = build_policy("equiactor", 4, fields=2, depth=1, heads=1, horizon=4, n_action_steps=4,
     ...                  backbone_kwargs=dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2))
-    >>> p.variant, p.u, p.config.action_rep
-    ('equiactor', 4, '1xR1 + 3x0')
+    >>> p.variant, p.u, p.config.control, p.config.action_rep, p.config.grounding
+    ('equiactor', 4, 'absolute', '1xR1 + 1x0 + 1xR1 + 1x0', 'none')
     """
     bkw = kw.pop("backbone_kwargs", None) or {}
     if backbone is None:

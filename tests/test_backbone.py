@@ -63,7 +63,8 @@ def test_custom_patch_encoder_plugs_in():
         def forward(self, x):
             return self.c(x).flatten(2).transpose(1, 2)
     from models.policy import build_policy
-    p = build_policy("equivla", 4, backbone=Backbone(vit=Enc(), dim=16, heads=2), fields=2, depth=1, heads=1, horizon=4, n_action_steps=4)
+    p = build_policy("equivla", 4, backbone=Backbone(vit=Enc(), dim=16, heads=2), control="relative",
+                     fields=2, depth=1, heads=1, horizon=4, n_action_steps=4)
     p.fit_normalizer(torch.randn(10, 6), torch.randn(10, 5))
     obs = dict(top=torch.rand(2, 3, 16, 16), wrist=torch.rand(2, 3, 16, 16), state=torch.randn(2, 6), instruction=["a", "b"])
     assert p.predict_action_chunk(obs).shape == (2, 4, 5)

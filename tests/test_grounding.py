@@ -163,6 +163,10 @@ def test_grounding_is_validated():
     with pytest.raises(ValueError, match="EquiVLA perception"):
         PolicyConfig(variant="baseline", grounding="fused")
     assert PolicyConfig(variant="equivla", grounding="fused").grounding == "fused"
+    # '' (the default) resolves per variant, so `--variant baseline` needs no extra flag
+    assert PolicyConfig(variant="equivla").grounding == "fused"
+    assert PolicyConfig(variant="baseline").grounding == "none"
+    assert PolicyConfig(variant="equiactor").grounding == "none"
 
 
 def test_grounded_policy_trains_saves_and_loads(tmp_path):

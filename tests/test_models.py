@@ -159,7 +159,7 @@ def test_equivla_c4_exact_end_to_end():
 def test_equivla_c4_exact_with_relative_focus_features():
     """The goal-relative features (focus head on the keypoints, minus the gripper xy) keep
     EquiVLA C_4 exactly equivariant end to end."""
-    p = _policy("equivla", 4, keypoints=2, focus_aux=True, focus_relative=True)
+    p = _policy("equivla", 4, keypoints=2, focus_aux=True, focus_relative=True, grounding="none")
     assert p.actor.extra_rep.dim == 2 * 2 * 4 + 4
     r = epsilon_eq(p, _obs())
     assert r["max"] < 1e-4 * max(r["scale"], 1.0), r

@@ -12,7 +12,10 @@ BK = dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
 
 
 def _policy(variant, u=4, **kw):
+    """A tiny policy; relative control unless ``control`` is given (the batches below have
+    5-dimensional relative actions)."""
     torch.manual_seed(0)
+    kw.setdefault("control", "relative")
     p = build_policy(variant, u, fields=4, depth=1, heads=2, horizon=4, n_action_steps=2, backbone_kwargs=BK, **kw)
     p.fit_normalizer(torch.randn(100, 6), torch.randn(100, p.action_dim))
     return p
@@ -126,7 +129,8 @@ def test_bad_inputs():
         build_policy("gr00t", 8)
     with pytest.raises(ValueError, match="control"):
         build_policy("equivla", 8, control="velocity", backbone_kwargs=BK)
-    q = build_policy("baseline", 4, fields=4, depth=1, heads=2, horizon=4, n_action_steps=4, backbone_kwargs=BK)
+    q = build_policy("baseline", 4, control="relative", fields=4, depth=1, heads=2, horizon=4, n_action_steps=4,
+                     backbone_kwargs=BK)
     with pytest.raises(ValueError, match="normaliser not fitted"):
         q(b)
 

@@ -33,7 +33,7 @@ def shared(tmp_path_factory):
 
 def tiny(shared, out, steps=4, **extra):
     args = ["--variant", "equivla", "--tasks", "pick_place", "--episodes", "3", "--data-dir", shared["data"],
-            "--backbone", shared["backbone"], "--pretrain-steps", "3", "--pretrain-scenes", "8",
+            "--backbone", shared["backbone"], "--pretrain-steps", "3", "--pretrain-scenes", "8", "--recovery-episodes", "1",
             "--cache-dir", shared["cache"], "--steps", str(steps), "--batch-size", "4", "--out", str(out),
             "--fields", "2", "--depth", "1", "--heads", "1", "--ckpt-every", "2", "--log-every", "1",
             "--eval-episodes", "0", "--group-order", "4", "--horizon", "8", "--n-action-steps", "4"]

@@ -25,7 +25,7 @@ def shared(tmp_path_factory):
 
 def tiny_args(shared, out, variant="equivla", steps=4, **extra):
     args = ["--variant", variant, "--tasks", "pick_place", "--episodes", "3", "--data-dir", shared["data"],
-            "--backbone", shared["backbone"], "--pretrain-steps", "3", "--pretrain-scenes", "8", "--cache-dir", shared["cache"],
+            "--backbone", shared["backbone"], "--pretrain-steps", "3", "--pretrain-scenes", "8", "--recovery-episodes", "1", "--cache-dir", shared["cache"],
             "--steps", str(steps), "--batch-size", "4", "--out", str(out), "--fields", "2", "--depth", "1",
             "--heads", "1", "--ckpt-every", "2", "--log-every", "1", "--eval-episodes", "0", "--group-order", "4",
             "--no-bf16"]
@@ -163,11 +163,11 @@ def test_dataset_from_other_scenes_is_refused(tmp_path):
 
     import sim
     Config, ensure_data = train.Config, train.ensure_data
-    sim.collect.collect("place", 1, tmp_path / "place-relative", workers=1, progress=False,
+    sim.collect.collect("place", 1, tmp_path / "place-absolute", control="absolute", workers=1, progress=False,
                         env_kwargs={"start_radius": 0.0})
     with pytest.raises(SystemExit, match="start_radius"):
-        ensure_data(Config(data_dir=str(tmp_path), episodes=1, start_radius=0.1), ["place"])
-    assert ensure_data(Config(data_dir=str(tmp_path), episodes=1, start_radius=0.0), ["place"])
+        ensure_data(Config(data_dir=str(tmp_path), episodes=1, recovery_episodes=0, start_radius=0.1), ["place"])
+    assert ensure_data(Config(data_dir=str(tmp_path), episodes=1, recovery_episodes=0, start_radius=0.0), ["place"])
 
 
 def test_empty_instruction_tokenizes_like_the_old_shared_memory_bug():
