@@ -84,3 +84,25 @@ def test_train_config_checks_recovery_episodes():
     with pytest.raises((ValueError, SystemExit)):
         train.parse_args(["--recovery-episodes", "-1"])
     assert train.parse_args(["--recovery-episodes", "7"]).recovery_episodes == 7
+
+
+def test_trace_episode_prints_one_line_per_chunk(tmp_path, capsys):
+    """The failure tracer replays an evaluation episode chunk by chunk (tiny random policy)."""
+    import json
+
+    import torch
+
+    from models.policy import build_policy, save_pretrained
+    from scripts import load_script
+    torch.manual_seed(0)
+    p = build_policy("equivla", 4, fields=2, depth=1, heads=1, horizon=8, n_action_steps=8,
+                     backbone_kwargs=dict(image_size=64, patch=8, vit_dim=16, vit_depth=1, heads=2))
+    p.fit_normalizer(torch.randn(50, 6) * 0.1, torch.randn(50, p.action_dim) * 0.1)
+    save_pretrained(p, tmp_path / "pol", extra={"run": {"tasks": "place", "start_radius": 0.1}})
+    tr = load_script("experiments/diagnostics/trace_episode.py")
+    tr.main(["--run", str(tmp_path / "pol"), "--scene-seed", str(sim.RECOVERY_SEED_BASE)])
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    chunks, end = lines[:-1], lines[-1]
+    assert end["steps"] <= 120 and len(chunks) == math.ceil(end["steps"] / 8)
+    assert all(len(c["focus_pred"]) == 2 and len(c["first_action"]) == p.action_dim for c in chunks)
+    assert end["instruction"].startswith("put the")

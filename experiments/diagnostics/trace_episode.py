@@ -45,10 +45,13 @@ def _focus_prediction(policy, obs):
 def main(argv=None):
     a = build_parser().parse_args(argv)
     policy = policy_of_run(a.run).eval()
-    task = a.task or policy.config_extra.get("tasks", ["place"])[0] if hasattr(policy, "config_extra") else a.task
-    task = task or "place"
+    run = getattr(policy, "run_config", {}).get("run", {})
+    task = a.task or str(run.get("tasks", "place")).split(",")[0]
+    if task == "all":
+        raise SystemExit("the run trained on every task: pass --task")
     n_exec = a.n_action_steps or policy.n_action_steps
-    env = TabletopEnv(task, control=policy.config.control, image_size=policy.backbone.image_size, start_radius=0.1)
+    env = TabletopEnv(task, control=policy.config.control, image_size=policy.backbone.image_size,
+                      start_radius=float(run.get("start_radius", 0.1)))
     obs, info = env.reset(seed=a.scene_seed)
     step, call, done, success = 0, 0, False, False
     while not done:
