@@ -112,7 +112,8 @@ class Config:
 
 
 TRAIN_RULES = {
-    "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)), "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
+    "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)),
+    "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
