@@ -148,6 +148,11 @@ main_one() {  # main_one KIND SEED [train.py flags]
 main_job() {
   local s
   for s in 0 1; do main_one grounded $s; main_one paper $s --grounding none; done
+  # ablation: the main job without the recovery demonstrations (seed 0)
+  COMMON="" train runs/ablation-grounded-norec-s0 --seed 0 --eval-episodes 0 --recovery-episodes 0 || return 1
+  result "$R/success-ablation-grounded-norec-s0-validation.json" success --run runs/ablation-grounded-norec-s0 \
+    --episodes 50 --workers 1 --seed-base 900000
+  result "$R/success-ablation-grounded-norec-s0.json" success --run runs/ablation-grounded-norec-s0 --episodes 50 --workers 1
 }
 
 case "${QUEUE:-all}" in
