@@ -216,9 +216,9 @@ class Expert:
                         np.float32)
 
 
-def make_expert(task: str, control: str = "relative", seed: int | None = None) -> Expert:
+def make_expert(task: str, control: str = "relative", seed: int | None = None, miss_first: bool = False) -> Expert:
     """Construct the scripted expert for ``task`` (see ``Expert``)."""
-    return Expert(task, control=control, seed=seed)
+    return Expert(task, control=control, seed=seed, miss_first=miss_first)
 
 
 def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, options=None,
@@ -240,7 +240,7 @@ def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, opt
     """
     env = env.unwrapped
     obs, info = env.reset(seed=seed, options=options)
-    expert = Expert(env.task, env.control, seed if expert_seed is None else expert_seed, miss_first=recovery)
+    expert = make_expert(env.task, env.control, seed if expert_seed is None else expert_seed, miss_first=recovery)
     expert.reset(obs, info)
     start = None
     keys = ("top", "wrist", "state", "actions_relative", "actions_absolute", "focus_xy",

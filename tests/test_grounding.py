@@ -11,7 +11,7 @@ import torch
 
 from cyclic import Rep, rotate_tokens
 from models.equivariance import epsilon_eq
-from models.perceptor import GroundedTokenGate, SpatialKeypoints, unit_patch_centers
+from models.perceptor import GroundedTokenGate, SpatialKeypoints, aligned_invariant, unit_patch_centers
 from models.policy import PolicyConfig, build_policy
 
 BK = dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
@@ -44,22 +44,10 @@ def _obs(B=3, size=32, seed=0):
                              "put the blue block on the red pad"][:B])
 
 
-_SCENES = {}
-
-
 def _scenes():
     """Rendered simulator observations (32 x 32; pick_place has three blocks and two pads)."""
-    if not _SCENES:
-        import sim
-        obs = []
-        for task, seed in (("pick_place", 3), ("pick_place", 8), ("stack", 5)):
-            env = sim.TabletopEnv(task, image_size=32)
-            o, _ = env.reset(seed=seed)
-            obs.append(o)
-            env.close()
-        _SCENES.update(top=np.stack([o["top"] for o in obs]), wrist=np.stack([o["wrist"] for o in obs]),
-                       state=np.stack([o["state"] for o in obs]), instruction=[o["instruction"] for o in obs])
-    return dict(_SCENES)
+    from scenes import rendered_scenes
+    return rendered_scenes((("pick_place", 3), ("pick_place", 8), ("stack", 5)))
 
 
 # ----------------------------------------------------------------------------- the gate
@@ -82,6 +70,27 @@ def test_token_gate_commutes_with_every_token_permutation_and_group_element(u, l
         perm = torch.randperm(N)
         got = gate(rep.act(g, eq)[..., perm, :], grounded[..., perm, :])
         torch.testing.assert_close(got, rep.act(g, out)[..., perm, :], atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("u", [1, 2, 3, 4, 5, 8])
+@pytest.mark.parametrize("lead", [(2,), (1, 3)])
+def test_aligned_invariant_is_invariant_per_token_and_follows_the_token_permutation(u, lead):
+    """aligned_invariant(pi (x) rho_reg(g) z) = pi aligned_invariant(z) for every g of C_u and a
+    random token permutation pi, to float precision, odd and even u, any leading shape; and it is
+    u times the slot mean (the mean of the u aligned copies, since z_eq carries a 1/u)."""
+    torch.manual_seed(u)
+    D, N = 3, 7
+    z = torch.randn(*lead, N, D * u)
+    rep = Rep.regular(u, D)
+    out = aligned_invariant(z, u)
+    assert out.shape == (*lead, N, D)
+    torch.testing.assert_close(out, z.unflatten(-1, (D, u)).sum(-1))
+    for g in range(u):
+        perm = torch.randperm(N)
+        torch.testing.assert_close(aligned_invariant(rep.act(g, z)[..., perm, :], u), out[..., perm, :],
+                                   atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="multiple of u"):
+        aligned_invariant(torch.randn(2, N, 7), 2)
 
 
 def test_token_gate_starts_as_identity_and_checks_shapes():

@@ -12,7 +12,6 @@ equivariance error of random-weight C_8 / C_16 EquiVLA policies on simulator sce
 import math
 import time
 
-import numpy as np
 import pytest
 import torch
 
@@ -191,22 +190,10 @@ def _policy(u):
     return p.eval()
 
 
-_SCENES = {}
-
-
 def _scenes():
     """Rendered simulator observations (32 x 32, two tasks, two seeds), batched."""
-    if not _SCENES:
-        import sim
-        obs = []
-        for task, seed in (("pick_place", 3), ("stack", 5)):
-            env = sim.TabletopEnv(task, image_size=32)
-            o, _ = env.reset(seed=seed)
-            obs.append(o)
-            env.close()
-        _SCENES.update(top=np.stack([o["top"] for o in obs]), wrist=np.stack([o["wrist"] for o in obs]),
-                       state=np.stack([o["state"] for o in obs]), instruction=[o["instruction"] for o in obs])
-    return dict(_SCENES)
+    from scenes import rendered_scenes
+    return rendered_scenes((("pick_place", 3), ("stack", 5)))
 
 
 def chunk_errors(policy, obs, elements, scheme=None, monkeypatch=None):

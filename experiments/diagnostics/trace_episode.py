@@ -32,13 +32,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _focus_prediction(policy, obs):
-    """(2, 2) metres: the focus head's object / destination prediction, or None."""
+def _focus_prediction(policy, obs, features):
+    """(2, 2) metres: the focus head's object / destination prediction from the frame's
+    ``features`` (``policy.encode_frames``), or None."""
     if policy.focus_head is None or policy.config.focus_oracle:
         return None
     with torch.no_grad():
-        f = policy.encode_frames(obs["top"][None], obs["wrist"][None])
-        kp = policy.context(f, [obs["instruction"]], 1)[-1]
+        kp = policy.context(features, [obs["instruction"]], 1)[-1]
         return (policy.focus_head(kp).reshape(2, 2) * FOCUS_SCALE).tolist()
 
 
@@ -57,12 +57,14 @@ def main(argv=None):
     while not done:
         noise = torch.from_numpy(episode_noise(a.seed, a.scene_seed, call, policy.chunk_shape))[None]
         batch = {k: (np.asarray(obs[k])[None] if k != "instruction" else [obs[k]]) for k in obs}
-        with torch.no_grad():
-            chunk = policy.predict_action_chunk(batch, noise=noise)[0].numpy()
+        with torch.no_grad():  # the frame is encoded once, for the chunk and the focus readout
+            feats = policy.encode_frames(batch["top"], batch["wrist"])
+            chunk = policy.predict_action_chunk(batch, noise=noise, features=feats)[0].numpy()
         s = obs["state"]
         print(json.dumps({"step": step, "gripper_xyz": np.round(s[:3], 3).tolist(), "width": round(float(s[5]), 3),
                           "focus_true": np.round(info["focus_xy"], 3).tolist(),
-                          "focus_pred": None if (p := _focus_prediction(policy, obs)) is None else np.round(p, 3).tolist(),
+                          "focus_pred": None if (p := _focus_prediction(policy, obs, feats)) is None
+                          else np.round(p, 3).tolist(),
                           "first_action": np.round(chunk[0], 3).tolist()}))
         for t in range(n_exec):
             obs, r, term, trunc, info = env.step(chunk[t])

@@ -1,0 +1,22 @@
+"""Rendered simulator observations for the end-to-end equivariance tests (shared, cached)."""
+import numpy as np
+
+_CACHE: dict = {}
+
+
+def rendered_scenes(pairs, size: int = 32) -> dict:
+    """``{"top", "wrist", "state", "instruction"}`` batched over the ``(task, seed)`` pairs: each
+    scene reset with its seed and rendered at ``size`` px (cached per pairs and size; a copy of the
+    dict is returned)."""
+    key = (tuple(pairs), size)
+    if key not in _CACHE:
+        import sim
+        obs = []
+        for task, seed in pairs:
+            env = sim.TabletopEnv(task, image_size=size)
+            o, _ = env.reset(seed=seed)
+            obs.append(o)
+            env.close()
+        _CACHE[key] = dict(top=np.stack([o["top"] for o in obs]), wrist=np.stack([o["wrist"] for o in obs]),
+                           state=np.stack([o["state"] for o in obs]), instruction=[o["instruction"] for o in obs])
+    return dict(_CACHE[key])
