@@ -1,6 +1,6 @@
 """The paper's experiments, in miniature, as subcommands.
 
-    python3 eval.py success --run runs/default [--episodes 50] [--rotation 90] [--video DIR]
+    python3 eval.py success --run runs/default [--episodes 50] [--rotation 90] [--video DIR [--video-episodes 3]]
     python3 eval.py rotation --run runs/a --run runs/b [--angles 0 45 90 ...]
     python3 eval.py equivariance --run runs/a --run runs/b [--observations 64] [--plot out.png]
     python3 eval.py orientation-shift --run runs/a [--episodes 20] [--plot out.png]
@@ -50,18 +50,18 @@ def run_tasks(policy, tasks_arg):
 # ----------------------------------------------------------------------------- subcommands
 
 
-def save_videos(frames: dict, out: Path):
-    """Write each episode's top-camera frames (``{scene seed: [uint8 (H, W, 3)]}``) as an
-    animated GIF ``out/seed<scene seed>.gif`` (Pillow, via matplotlib's dependency)."""
-    import safeio
-    from PIL import Image
-
-    out.mkdir(parents=True, exist_ok=True)
-    for seed, fr in frames.items():
-        imgs = [Image.fromarray(f).resize((f.shape[1] * 3, f.shape[0] * 3), Image.NEAREST) for f in fr]
-        safeio.atomic_write(out / f"seed{seed}.gif",
-                            lambda p: imgs[0].save(p, format="GIF", save_all=True, append_images=imgs[1:],
-                                                   duration=100, loop=0))
+def save_videos(result: dict, out: Path) -> list[str]:
+    """Write each rendered episode of a ``run_episodes`` result (its ``"renders"``, popped) as
+    ``out/seed<scene seed>.mp4`` (GIF without imageio-ffmpeg: ``sim.video``), the instruction and
+    the outcome drawn on; returns the paths written."""
+    from sim.video import annotate_episode, write_video
+    per = {e["seed"]: e for e in result["per_episode"]}
+    paths = []
+    for seed, r in result.pop("renders").items():
+        e = per[seed]
+        frames = annotate_episode(r["frames"], r["instruction"], e["success"], e["length"], header=f"seed {seed}  ")
+        paths.append(str(write_video(out / f"seed{seed}", frames)))
+    return paths
 
 
 def _evaluate(pol, a, tasks, rotation_deg: float, env_kwargs: dict) -> dict:
@@ -70,8 +70,9 @@ def _evaluate(pol, a, tasks, rotation_deg: float, env_kwargs: dict) -> dict:
     seed_base = sim.EVAL_SEED_BASE if a.seed_base is None else a.seed_base
     return evaluate(pol, tasks, a.episodes, seed=a.seed, seed_base=seed_base, workers=a.workers,
                     rotation=math.radians(rotation_deg), env_kwargs=env_kwargs, n_action_steps=a.n_action_steps,
-                    device=a.device, record_frames=bool(getattr(a, "video", None)), instruction=a.instruction,
-                    progress=not a.json)
+                    device=a.device, instruction=a.instruction, progress=not a.json,
+                    render_episodes=a.video_episodes if getattr(a, "video", None) else 0,
+                    render_size=getattr(a, "video_size", None) or sim.VIDEO_SIZE)
 
 
 def cmd_success(a):
@@ -80,8 +81,9 @@ def cmd_success(a):
     for run, pol in a.policies.items():
         r = _evaluate(pol, a, run_tasks(pol, a.tasks), a.rotation, training_scene_kwargs(pol, narrow=False))
         if a.video:
+            sub = Path(a.video) if len(a.policies) == 1 else Path(a.video) / str(run).strip("/").replace("/", "_")
             for t, x in r["tasks"].items():
-                save_videos(x.pop("frames"), Path(a.video) / t)
+                x["videos"] = save_videos(x, sub / t)
         out[run] = r
     if a.json:
         print(json.dumps({"command": "success", "results": out}))
@@ -99,10 +101,8 @@ def training_scene_kwargs(pol, narrow: bool | None = None) -> dict:
     """Env kwargs that draw scenes from the run's training distribution: the narrow sector/yaw
     range for ``--narrow`` runs, the full table otherwise (``narrow=False`` forces the full
     table), with the run's gripper start disk -- all read from the run's saved config."""
-    from sim.env import scene_kwargs
-    rc = pol.run_config
-    narrow = bool(rc.get("narrow")) if narrow is None else narrow
-    return scene_kwargs(narrow, float(rc.get("start_radius", 0.0)))
+    from sim.env import run_scene_kwargs
+    return run_scene_kwargs(pol.run_config, narrow)
 
 
 def cmd_rotation(a):
@@ -124,24 +124,10 @@ def cmd_orientation_shift(a):
 
 
 def _print_angle_table(name, out, a):
-    if a.plot:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for run, r in out.items():
-            ang = [float(k) for k in r]
-            rate = np.array([100 * v["success_rate"] for v in r.values()])
-            lo = rate - np.array([100 * v["ci95"][0] for v in r.values()])
-            hi = np.array([100 * v["ci95"][1] for v in r.values()]) - rate
-            ax.errorbar(ang, rate, yerr=[lo, hi], marker="o", capsize=3, label=Path(run).name)
-        ax.set_xlabel("scene rotation (degrees)")
-        ax.set_ylabel("success rate (%)")
-        ax.set_ylim(0, 100)
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(a.plot, dpi=120)
+    if a.plot:  # Wilson 95% error bars (sim.rollout.wilson) from each angle's pooled counts
+        from sim.plots import success_vs_angle
+        success_vs_angle({Path(run).name: {float(k): (v["successes"], v["episodes"]) for k, v in r.items()}
+                          for run, r in out.items()}, a.plot, title=f"{name}: success per scene rotation")
     if a.json:
         print(json.dumps({"command": name, "success_rate": {run: {k: v["success_rate"] for k, v in r.items()}
                                                              for run, r in out.items()}, "results": out}))
@@ -313,7 +299,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = common(sub.add_parser("success", help="success rate per task with a 95%% Wilson interval", **fmt))
     rollout_flags(p, 50)
     p.add_argument("--rotation", type=_finite, default=0.0, help="whole-scene rotation in degrees")
-    p.add_argument("--video", default=None, help="directory for rollout GIFs (one per episode)")
+    p.add_argument("--video", default=None,
+                   help="directory for episode videos: DIR/<task>/seed<scene seed>.mp4 (GIF without imageio-ffmpeg; "
+                        "with several --run DIR/<run>/<task>/), instruction and outcome drawn on")
+    p.add_argument("--video-episodes", type=_int_at_least(1), default=None,
+                   help="with --video: film the first N episodes of each task (default 3)")
+    p.add_argument("--video-size", type=_int_at_least(16), default=None,
+                   help="with --video: frame side in px (the render camera at this size; default "
+                        "sim.VIDEO_SIZE, at most sim.env.MAX_RENDER_SIZE)")
     p.set_defaults(fn=cmd_success)
     for name, fn, default in (("rotation", cmd_rotation, [0, 45, 90, 135, 180, 225, 270, 315]),
                               ("orientation-shift", cmd_orientation_shift, None)):
@@ -336,10 +329,34 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def check_video_flags(ap, a) -> None:
+    """``--video`` must name a directory (existing or new, not a file); ``--video-episodes`` and
+    ``--video-size`` need ``--video``; fills their defaults (3 episodes, ``sim.VIDEO_SIZE`` px)."""
+    if not hasattr(a, "video"):
+        return
+    if a.video is None:
+        for flag in ("video_episodes", "video_size"):
+            if getattr(a, flag) is not None:
+                ap.error(f"--{flag.replace('_', '-')} needs --video DIR")
+        return
+    d = Path(a.video)
+    if d.exists() and not d.is_dir():
+        ap.error(f"--video {a.video}: exists and is not a directory")
+    for parent in d.parents:
+        if parent.exists() and not parent.is_dir():
+            ap.error(f"--video {a.video}: {parent} is not a directory")
+    a.video_episodes = 3 if a.video_episodes is None else a.video_episodes
+    import sim
+    a.video_size = sim.VIDEO_SIZE if a.video_size is None else a.video_size
+    if a.video_size > sim.env.MAX_RENDER_SIZE:
+        ap.error(f"--video-size must be <= {sim.env.MAX_RENDER_SIZE}, got {a.video_size}")
+
+
 def main(argv=None):
     ap = build_parser()
     a = ap.parse_args(argv)
     import sim
+    check_video_flags(ap, a)
     for t in a.tasks or []:
         try:
             sim.task_spec(t)

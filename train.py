@@ -6,9 +6,10 @@ over 500 lines by design: the whole recipe, nanoGPT-like, in reading order).
     torchrun --nproc_per_node=2 train.py --steps 500  # DDP (gloo on CPU, nccl on CUDA)
 
 Reading order: configuration (one validated dataclass; the command line is generated from
-it) -> distributed setup -> data (collected if missing) -> frozen backbone (pretrained if
-missing) -> policy (or the latest checkpoint's) -> per-frame feature cache -> the training
-loop -> save -> a seeded evaluation.
+it) -> distributed setup -> data (collected if missing, or a LeRobotDataset v3 converted once:
+``--lerobot``, sim/lerobot.py) -> frozen backbone (pretrained if missing) -> policy (or the
+latest checkpoint's) -> per-frame feature cache -> the training loop -> save -> a seeded
+evaluation.
 
 A run directory ``OUT`` holds ``config.json`` (the resolved config), ``policy/`` (the trained
 policy, ``models.save_pretrained``: everything needed to evaluate it, frozen backbone
@@ -36,6 +37,7 @@ import torch
 import torch.distributed as dist
 
 from models import Policy, PolicyConfig, validate_config
+from models.loss_curve import write_loss_curve
 from models.policy import config_field
 
 # ----------------------------------------------------------------------------- config
@@ -50,6 +52,11 @@ class Config:
                                           "regrasp recorded: sim.experts.run_episode), in DATA_DIR/<task>-<control>"
                                           "[-narrow]-recovery, scene seeds sim.RECOVERY_SEED_BASE+ (0 = none)")
     data_dir: str = config_field("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
+    lerobot: str = config_field("", "train on this LeRobotDataset v3 directory instead of collecting (converted once "
+                                "into CACHE_DIR/lerobot-<digest>; needs an existing --backbone; sim/lerobot.py)")
+    lerobot_keys: str = config_field("", "with --lerobot: ROLE=KEY,... for keys other than observation.images.top, "
+                                     "observation.images.wrist, observation.state, action, observation.focus_xy "
+                                     "(roles top, wrist, state, action, focus)")
     backbone: str = config_field("checkpoints/backbone-scenes.safetensors", "frozen backbone weights (pretrained there if missing)")
     pretrain_steps: int = config_field(1000, "backbone pretraining steps (when the backbone is missing)")
     pretrain_scenes: int = config_field(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
@@ -187,11 +194,30 @@ def check_paths(cfg: Config) -> None:
             safeio.read_safetensors_metadata(cfg.backbone)
         except safeio.IntegrityError as e:
             raise SystemExit(f"--backbone: {e}")
+    if cfg.lerobot:
+        check_lerobot(cfg)
     try:
         if cfg.resume and latest_checkpoint(cfg.out) is None:
             raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")
     except safeio.IntegrityError as e:
         raise SystemExit(f"checkpoint of {cfg.out} is unusable: {e}")
+
+
+def check_lerobot(cfg: Config) -> None:
+    """A ``--lerobot`` dataset's features against the policy (cameras, square images of the
+    backbone's size, 6 state entries, the action size of ``--control``), from its metadata alone."""
+    from models.backbone import Backbone
+    from sim.lerobot import check_source, require_ledataset
+    if not Path(cfg.backbone).is_file():
+        raise SystemExit(f"--lerobot needs an existing --backbone ({cfg.backbone} is missing): pretraining one "
+                         f"needs the simulator's scenes and focus targets (train once without --lerobot)")
+    try:
+        require_ledataset()
+        with torch.random.fork_rng():  # building the modules draws from the seeded RNG: leave it untouched
+            size = Backbone.load(cfg.backbone).image_size
+        check_source(cfg.lerobot, cfg.lerobot_keys or None, cfg.policy.control, size)
+    except (ImportError, RuntimeError, OSError, ValueError) as e:  # LeRobotFormatError is a ValueError
+        raise SystemExit(f"--lerobot {cfg.lerobot}: {e}")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -342,7 +368,7 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
         "actions": t(dataset.actions[chunk]).to(device),
         "action_pad": t(pad).to(device),
         "instruction": [dataset.instructions[dataset.frame_episode[i]] for i in idx],
-        "focus_xy": t(dataset.focus_xy[idx]).to(device),
+        **({} if dataset.focus_xy is None else {"focus_xy": t(dataset.focus_xy[idx]).to(device)}),
     }
 
 
@@ -495,11 +521,23 @@ def main(argv=None):
 
     with stages.stage("data"):
         tasks = cfg.task_list()
-        dirs = ensure_data(cfg, tasks)
+        from sim.lerobot import LeRobotFormatError, has_focus_targets, import_dataset
+        if cfg.lerobot:  # a LeRobotDataset v3, converted once into the native format (sim/lerobot.py)
+            try:
+                dirs = [import_dataset(cfg.lerobot, cfg.cache_dir, cfg.lerobot_keys or None, cfg.policy.control, log=log)]
+            except (LeRobotFormatError, sim.data.DatasetError) as e:
+                raise SystemExit(f"--lerobot {cfg.lerobot}: {e}")
+        else:
+            dirs = ensure_data(cfg, tasks)
         dataset = sim.data.DemoDataset([str(d) for d in dirs], horizon=cfg.policy.horizon,
                                        control=cfg.policy.control, data_fraction=cfg.data_fraction)
+        if not has_focus_targets(dataset):  # a foreign dataset: no focus loss, no oracle
+            if cfg.policy.focus_oracle:
+                raise SystemExit("--focus-oracle needs focus targets, which this dataset lacks")
+            dataset.focus_xy = None
+            log("data: no focus targets (focus_xy) in this dataset: the auxiliary focus loss is off")
         digest = data_digest(dirs)
-        log(f"data: {dataset.num_episodes} episodes, {len(dataset)} samples from {', '.join(tasks)}")
+        log(f"data: {dataset.num_episodes} episodes, {len(dataset)} samples from {cfg.lerobot or ', '.join(tasks)}")
     with stages.stage("backbone"):  # new on the frozen backbone, or resumed with the checkpoint's backbone
         policy, optim_state, start = resume_or_build(cfg, dataset, digest, device)
     with stages.stage("cache"):
@@ -520,6 +558,7 @@ def main(argv=None):
         with stages.stage("save"):
             policy.save_pretrained(out / "policy", extra={"run": run_cfg})
         log(f"trained {cfg.steps - start} steps in {stages.rows[-2]['seconds']:.0f}s -> {out / 'policy'}")
+        log(write_loss_curve(out)[1])  # OUT/loss.png from the whole metrics.jsonl (skipped without matplotlib)
         if cfg.eval_episodes > 0:
             with stages.stage("evaluate", episodes=cfg.eval_episodes * len(tasks)) as info:
                 res = final_evaluation(cfg, policy, tasks, device)

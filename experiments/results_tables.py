@@ -1,6 +1,6 @@
 """Print RESULTS.md's tables (markdown) from the JSON files ``experiments/reproduce.sh`` writes.
 
-    python3 -m experiments.results_tables [--dir docs/results] [--runs runs]
+    python3 -m experiments.results_tables [--dir docs/results] [--runs runs] [--plots docs/results]
 
 Nothing here is typed in by hand: every cell comes from an ``eval.py ... --json`` output
 (success counts with Wilson 95% intervals, success per rotation angle, epsilon_eq), and the
@@ -148,6 +148,21 @@ def angle_table(d, kind, title, episodes=10, away=()):
               + "".join(far_cell))
 
 
+def angle_plot(d, kind, title, out, episodes=10) -> Path | None:
+    """The per-angle success of ``{kind}-narrow-{variant}.json`` (``episodes`` per angle, as
+    ``angle_table``) as a PNG ``out``, one line per method, Wilson 95% error bars (``sim.plots``);
+    None when no result exists yet."""
+    from sim.plots import success_vs_angle
+    names = list(VARIANTS) + [("grounded", "EquiVLA, grounded")]
+    series = {}
+    for v, name in names:
+        r = load(d, f"{kind}-narrow-{v}.json")
+        if r:
+            sr = next(iter(r["success_rate"].values()))
+            series[name] = {float(a): (round(x * episodes), episodes) for a, x in sr.items()}
+    return success_vs_angle(series, out, title=title) if series else None
+
+
 def _table_place(d: Path) -> None:
     """Table 1: success on ``place`` per variant and seed, pooled, and the training times."""
     print("### 1. Success on `place` (50 evaluation episodes per seed; Wilson 95% CI)\n")
@@ -284,7 +299,12 @@ def main():
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dir", default="docs/results")
     ap.add_argument("--runs", default="runs", help="where the runs' metrics.jsonl live (runs/v1 for the first configuration)")
+    ap.add_argument("--plots", default=None, metavar="DIR",
+                    help="also write the per-angle success plots (Wilson 95%% bars) DIR/rotation-narrow.png, "
+                         "DIR/orientation-narrow.png")
     a = ap.parse_args()
+    if a.plots is not None and Path(a.plots).exists() and not Path(a.plots).is_dir():
+        ap.error(f"--plots {a.plots}: exists and is not a directory")
     global RUNS, ARCHIVE
     d, RUNS = Path(a.dir), Path(a.runs)
     ARCHIVE = d / "metrics"
@@ -300,6 +320,11 @@ def main():
     _table_sample_efficiency(d)
     _table_group_order(d)
     angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
+    if a.plots is not None:
+        for kind, title in (("rotation", "Table 2: rotation generalisation (trained narrow), 10 episodes per angle"),
+                            ("orientation", "Table 6: orientation shift (trained narrow), 10 episodes per angle")):
+            path = angle_plot(d, kind, title, Path(a.plots) / f"{kind}-narrow.png")
+            print(f"\n{kind} plot: {path or '(no results yet)'}")
 
 
 if __name__ == "__main__":

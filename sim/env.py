@@ -77,7 +77,29 @@ def scene_kwargs(narrow: bool = False, start_radius: float = START_RADIUS) -> di
           "yaw_range": [math.radians(x) for x in NARROW_YAW_DEG]} if narrow else {}
     kw["start_radius"] = float(start_radius)
     return kw
+
+
+def run_scene_kwargs(run_config: dict, narrow: bool | None = None) -> dict:
+    """:func:`scene_kwargs` of a trained run, from its saved training config (``policy.run_config
+    ["run"]``): its ``narrow`` flag (``narrow=False`` forces the full table) and gripper start disk
+    (runs from before ``start_radius`` existed started at the table centre: 0)."""
+    narrow = bool(run_config.get("narrow")) if narrow is None else narrow
+    return scene_kwargs(narrow, float(run_config.get("start_radius", 0.0)))
+
+
 TRAIN_SEED_MAX = 999_999
+RENDER_CAMERAS = ("top", "wrist")   # the model's cameras (sim.scene); render()'s choice
+MAX_RENDER_SIZE = 4096              # largest image side accepted (image_size, width, height)
+VIDEO_SIZE = 256                    # default side of filmed episodes (sim.rollout render_size, eval --video)
+
+
+def _pos_int(name: str, v, hi: int | None) -> int:
+    """``v`` as an int in ``[1, hi]`` (bools, non-integers and out-of-range values raise ValueError)."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    if v < 1 or (hi is not None and v > hi):
+        raise ValueError(f"{name} must be an integer in [1, {hi if hi is not None else 'inf'}], got {v}")
+    return int(v)
 
 CONTROL_HZ = 10
 N_SUBSTEPS = 25                 # 25 x 4 ms = 0.1 s per control step
@@ -202,9 +224,19 @@ class TabletopEnv(gym.Env):
     Args:
         task: short name or gymnasium id (see ``sim.TASKS``).
         control: ``"relative"`` or ``"absolute"`` (action parameterisation, see module doc).
-        image_size: side of the square top and wrist images (default 64).
-        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns the top image).
-        max_steps: episode time limit in control steps (truncation).
+        image_size: side of the square top and wrist images of the observation (default 64).
+        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns an image of ``camera``).
+        width, height: size of ``render()``'s image in pixels (default ``image_size``; positive,
+            at most ``MAX_RENDER_SIZE``); independent of the observation images, which stay
+            ``image_size`` (gymnasium's MuJoCo convention, e.g. ``width=480, height=480``).
+        camera: ``render()``'s camera, ``"top"`` or ``"wrist"`` (``RENDER_CAMERAS``; default top).
+        max_steps: episode time limit in control steps (a positive int; default the task's
+            ``TaskSpec.max_steps``, which is also the registered ``spec.max_episode_steps``).
+            ``truncated`` is True from step ``max_steps`` on, exactly as gymnasium's ``TimeLimit``
+            wrapper sets it (also on a step that terminates), so ``gym.make`` (which adds that
+            wrapper with the registered limit) and a bare ``TabletopEnv`` return identical steps.
+            Under ``gym.make`` change the limit with ``max_episode_steps=N`` (the wrapper's) and
+            ``max_steps=N`` together; ``make_vec_env`` and ``gym.make_vec`` take either and set both.
         sector: ``(lo, hi)`` radians: object centres' polar angles are sampled uniformly in this
             sector (default the full circle); radii are uniform-in-area in ``POS_RADIUS``.
         yaw_range: ``(lo, hi)`` radians: object yaws (and the initial gripper yaw) are sampled
@@ -222,17 +254,24 @@ class TabletopEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, task="pick_place", control="relative", image_size=64, render_mode=None,
-                 max_steps=None, sector=None, yaw_range=None, rotation=0.0, start_radius=None):
+                 max_steps=None, sector=None, yaw_range=None, rotation=0.0, start_radius=None,
+                 width=None, height=None, camera="top"):
         if control not in ACTION_REPS:
             raise ValueError(f"control must be 'relative' or 'absolute', got {control!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if camera not in RENDER_CAMERAS:
+            raise ValueError(f"camera must be one of {RENDER_CAMERAS} (render()'s camera), got {camera!r}")
         self.spec_task = task_spec(task)
         self.task = self.spec_task.name
         self.control = control
-        self.image_size = int(image_size)
+        self.image_size = _pos_int("image_size", image_size, MAX_RENDER_SIZE)
         self.render_mode = render_mode
-        self.max_steps = int(max_steps or self.spec_task.max_steps)
+        self.render_camera = camera
+        self.width = self.image_size if width is None else _pos_int("width", width, MAX_RENDER_SIZE)
+        self.height = self.image_size if height is None else _pos_int("height", height, MAX_RENDER_SIZE)
+        self.max_steps = (self.spec_task.max_steps if max_steps is None
+                          else _pos_int("max_steps", max_steps, None))
         self.sector = tuple(sector) if sector is not None else (0.0, 2 * np.pi)
         self.yaw_range = tuple(yaw_range) if yaw_range is not None else (0.0, 2 * np.pi)
         self.default_rotation = float(rotation)
@@ -243,7 +282,8 @@ class TabletopEnv(gym.Env):
 
         self.model = mujoco.MjModel.from_xml_string(S.build_xml(list(self.spec_task.kinds)))
         self.data = mujoco.MjData(self.model)
-        self._renderer = None
+        self._renderer = None          # observation images (image_size)
+        self._view_renderer = None     # render() images (height x width), when that size differs
         self._index_model()
         self._make_spaces()
         K = len(self.spec_task.kinds)
@@ -369,7 +409,12 @@ class TabletopEnv(gym.Env):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed=None, options=None):
-        """Reset; ``options={"rotation": theta}`` rotates the sampled scene by theta radians."""
+        """Reset; ``options={"rotation": theta}`` rotates the sampled scene by theta radians.
+
+        Seeding follows gymnasium: ``reset(seed=s)`` re-seeds ``self.np_random`` (every random
+        choice of a scene is drawn from it, nothing from global state), so scene s is the same
+        in any env; a later ``reset()`` without a seed continues that generator (the next scene
+        of the stream, not scene s again); the first reset without any seed draws entropy."""
         super().reset(seed=seed)
         options = options or {}
         self._seed = seed
@@ -449,7 +494,7 @@ class TabletopEnv(gym.Env):
         self._steps += 1
         success = (not self._physics_error) and self._success()
         terminated = bool(success or self._physics_error)
-        truncated = bool(self._steps >= self.max_steps and not terminated)
+        truncated = bool(self._steps >= self.max_steps)   # as gymnasium's TimeLimit (class docstring)
         if self._physics_error:
             self._sanitize_state()
         return self._obs(), float(success), terminated, truncated, self._info(success)
@@ -558,11 +603,32 @@ class TabletopEnv(gym.Env):
         return pos[[self.spec_task.mover, self.spec_task.dest], :2].astype(np.float32)
 
     # ------------------------------------------------------------------ obs / info / render
+    def _new_renderer(self, height: int, width: int) -> mujoco.Renderer:
+        """A renderer of ``height x width`` px; the model's offscreen buffer (640 x 480 by
+        default) is enlarged first when the size needs it."""
+        vis = self.model.vis.global_
+        vis.offwidth, vis.offheight = max(int(vis.offwidth), width), max(int(vis.offheight), height)
+        return mujoco.Renderer(self.model, height, width)
+
     def _render_cam(self, cam: str) -> np.ndarray:
+        """(image_size, image_size, 3) uint8 image of camera ``cam`` (an observation image)."""
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            self._renderer = self._new_renderer(self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera=cam)
         return self._renderer.render().copy()
+
+    def render_view(self, camera: str | None = None) -> np.ndarray:
+        """(height, width, 3) uint8 image of ``camera`` (default the env's ``camera``) at the
+        render size, whatever the ``render_mode`` (``render()`` is this in ``"rgb_array"`` mode)."""
+        camera = self.render_camera if camera is None else camera
+        if camera not in RENDER_CAMERAS:
+            raise ValueError(f"camera must be one of {RENDER_CAMERAS}, got {camera!r}")
+        if (self.height, self.width) == (self.image_size, self.image_size):
+            return self._render_cam(camera)
+        if self._view_renderer is None:
+            self._view_renderer = self._new_renderer(self.height, self.width)
+        self._view_renderer.update_scene(self.data, camera=camera)
+        return self._view_renderer.render().copy()
 
     def proprio(self) -> np.ndarray:
         """(6,) float32 ``[x, y, z, cos yaw, sin yaw, width]`` (see ``STATE_REP``)."""
@@ -628,18 +694,21 @@ class TabletopEnv(gym.Env):
         return self._target.copy()
 
     def render(self):
-        """Top-camera image (H, W, 3) uint8 when ``render_mode="rgb_array"``."""
+        """``(height, width, 3)`` uint8 image of the env's ``camera`` when ``render_mode="rgb_array"``
+        (else None)."""
         if self.render_mode != "rgb_array":
             return None
-        return self._render_cam("top")
+        return self.render_view()
 
     def close(self):
-        if self._renderer is not None:
-            try:
-                self._renderer.close()
-            except Exception:  # pragma: no cover
-                pass
-            self._renderer = None
+        for name in ("_renderer", "_view_renderer"):
+            r = getattr(self, name, None)
+            if r is not None:
+                try:
+                    r.close()
+                except Exception:  # pragma: no cover
+                    pass
+                setattr(self, name, None)
 
 
 def _make_env(gym_id: str, kwargs: dict):
@@ -647,14 +716,31 @@ def _make_env(gym_id: str, kwargs: dict):
     return gym.make(gym_id, **kwargs)
 
 
+def time_limit_kwargs(task: str, kwargs: dict) -> dict:
+    """``kwargs`` for ``gym.make(task's id, **out)`` with one time limit: ``max_steps`` (the
+    env's own) and ``max_episode_steps`` (gymnasium's ``TimeLimit``) both set to whichever was
+    given (the task's ``max_steps`` if neither); both given and different raises ValueError."""
+    kw = dict(kwargs)
+    a, b = kw.pop("max_steps", None), kw.pop("max_episode_steps", None)
+    if a is not None and b is not None and a != b:
+        raise ValueError(f"max_steps={a!r} and max_episode_steps={b!r} disagree (one time limit: give one)")
+    limit = task_spec(task).max_steps if a is None and b is None else (a if a is not None else b)
+    kw["max_steps"] = kw["max_episode_steps"] = _pos_int("max_steps", limit, None)
+    return kw
+
+
 def make_vec_env(task: str, num_envs: int, context: str = "spawn", **kwargs):
     """``gymnasium.vector.AsyncVectorEnv`` of ``num_envs`` copies of ``task`` (kwargs go to the
-    env). Uses the ``spawn`` start method (safe with EGL contexts); observations are batched:
+    env; ``max_steps``/``max_episode_steps``: :func:`time_limit_kwargs`). Uses the ``spawn``
+    start method (safe with EGL contexts); observations are batched:
     ``top`` (N, H, W, 3), ``state`` (N, 6), ``instruction`` a tuple of N str.  No autoreset:
-    call ``reset`` after episodes end (an ended env keeps stepping its final scene). Equivalent plain
-    gymnasium usage: ``gym.make("sim:EquiVLA/PickPlace-v0")`` imports ``sim`` in each worker."""
+    call ``reset`` after episodes end (an ended env keeps stepping its final scene).  Each env is
+    ``gym.make(id)`` (so with gymnasium's ``TimeLimit`` at the env's own limit).  It is also the
+    registered ids' ``vector_entry_point``: ``gym.make_vec("EquiVLA/Place-v0", num_envs=N)`` returns it."""
     import functools
     gid = task_spec(task).gym_id
+    _pos_int("num_envs", num_envs, None)
+    kwargs = time_limit_kwargs(gid, kwargs)
     fns = [functools.partial(_make_env, gid, dict(kwargs)) for _ in range(num_envs)]
     # shared_memory=False: gymnasium 1.4's shared-memory path returns every Text observation as
     # "aaaa..." (max_length times the first character), so the instructions would be lost;
@@ -666,3 +752,13 @@ def make_vec_env(task: str, num_envs: int, context: str = "spawn", **kwargs):
     # evaluation round does); stepping an env past its end is harmless here (masked by callers).
     return gym.vector.AsyncVectorEnv(fns, context=context, shared_memory=False,
                                      autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
+def vector_entry_point(num_envs: int = 1, task: str = "pick_place", **kwargs):
+    """The registered ids' ``vector_entry_point`` (``gym.make_vec(id, num_envs=N, **env kwargs)``
+    with the default vectorization mode): :func:`make_vec_env`.  ``gym.make_vec(...,
+    vectorization_mode="sync")`` also works; gymnasium's own ``"async"`` mode uses shared memory,
+    which turns the instruction strings into ``"aaaa..."`` (see ``make_vec_env``)."""
+    if kwargs.get("max_steps") is not None and kwargs.get("max_episode_steps") == task_spec(task).max_steps:
+        kwargs.pop("max_episode_steps")   # make_vec injected the registered default: max_steps decides
+    return make_vec_env(task, num_envs, **kwargs)

@@ -43,7 +43,7 @@ from typing import Any, Iterable, Protocol, Sequence
 import numpy as np
 import torch
 
-from .env import ACTION_REPS, EVAL_SEED_BASE, TabletopEnv, make_vec_env, task_spec
+from .env import ACTION_REPS, EVAL_SEED_BASE, MAX_RENDER_SIZE, VIDEO_SIZE, TabletopEnv, make_vec_env, task_spec
 
 __all__ = ["RolloutPolicy", "wilson", "episode_noise", "run_episodes", "evaluate", "summary_line"]
 
@@ -140,7 +140,8 @@ def _policy_control(policy, control):
 
 
 def _prepare(policy, task, episodes, *, seed, seed_base, workers, rotation, env_kwargs, control,
-             n_action_steps, device, record_frames, instruction, progress) -> dict:
+             n_action_steps, device, record_frames, instruction, progress, render_episodes=0,
+             render_size=VIDEO_SIZE) -> dict:
     """Validate every argument of :func:`run_episodes` (raises ValueError naming the argument)."""
     if not callable(getattr(policy, "predict_action_chunk", None)):
         raise ValueError("policy must have a predict_action_chunk(batch, noise) method (see RolloutPolicy)")
@@ -157,7 +158,9 @@ def _prepare(policy, task, episodes, *, seed, seed_base, workers, rotation, env_
         env_kwargs = {}
     if not isinstance(env_kwargs, dict):
         raise ValueError(f"env_kwargs must be a dict or None, got {type(env_kwargs).__name__}")
-    for k in ("control", "task"):
+    render_episodes = _int_arg("render_episodes", render_episodes, lo=0)
+    render_size = _int_arg("render_size", render_size, lo=16, hi=MAX_RENDER_SIZE)
+    for k in ("control", "task") + (("width", "height") if render_episodes else ()):
         if k in env_kwargs:
             raise ValueError(f"env_kwargs must not contain {k!r} (pass it as the {k} argument)")
     control = _policy_control(policy, control)
@@ -197,7 +200,8 @@ def _prepare(policy, task, episodes, *, seed, seed_base, workers, rotation, env_
                 workers=min(workers, episodes), rotation=float(rotation), env_kwargs=dict(env_kwargs),
                 control=control, H=H, A=A, n_exec=n_action_steps, device=device,
                 record_frames=bool(record_frames), instruction=instruction, progress=bool(progress),
-                priv=tuple(priv), low=low, high=high, max_steps=max_steps)
+                priv=tuple(priv), low=low, high=high, max_steps=max_steps,
+                render_episodes=min(render_episodes, episodes), render_size=render_size)
 
 
 # ----------------------------------------------------------------------------- rollout
@@ -230,7 +234,8 @@ class _Rollout:
     """The mutable state of one :func:`_run` over a vector env of ``W`` envs.
 
     Per episode (``E``): ``success``, ``length`` (env steps) and ``calls`` (predictions made);
-    ``frames`` maps scene seed -> recorded top images.  Per env slot: ``slot_ep`` (W,) the
+    ``frames`` maps scene seed -> recorded top images, ``renders`` scene seed -> render-camera
+    images of the first ``render_episodes`` episodes.  Per env slot: ``slot_ep`` (W,) the
     episode running there (-1: none) and ``cur`` its latest observation -- ``top``/``wrist``
     (W, S, S, 3) uint8, ``state`` (W, 6) float32, ``instruction`` (W strings) and one
     ``"priv:" + key`` array (W, ...) per privileged info key."""
@@ -241,6 +246,7 @@ class _Rollout:
         self.length = [0] * E
         self.calls = [0] * E
         self.frames: dict[int, list] = {}
+        self.renders: dict[int, list] = {}
         self.slot_ep = np.full(W, -1, np.int64)        # episode index running in each env (-1: none)
         self.cur: dict[str, Any] = {}                  # per-env latest observation / privileged info
         self.next_ep = W
@@ -279,6 +285,22 @@ class _Rollout:
         if self.cfg["record_frames"]:
             for s in range(W):
                 self.frames[base + s] = [self.cur["top"][s].copy()]
+        self.render(env, range(W), new=True)
+
+    def render(self, env, rows, new: bool = False) -> None:
+        """Append a render-camera frame to each rendered episode (episode index below
+        ``render_episodes``) running in env rows ``rows`` (``new``: start its list).  Renders
+        only when such an episode is there (``env.call("render_view")`` renders every env)."""
+        n = self.cfg["render_episodes"]
+        rows = [s for s in rows if 0 <= self.slot_ep[s] < n]
+        if not rows:
+            return
+        views = env.call("render_view")
+        for s in rows:
+            key = self.cfg["seed_base"] + int(self.slot_ep[s])
+            if new:
+                self.renders[key] = {"instruction": self.cur["instruction"][s], "frames": []}
+            self.renders[key]["frames"].append(np.asarray(views[s], np.uint8))
 
     def batch(self, rows) -> dict:
         """The policy batch of env rows ``rows`` (layout of :class:`RolloutPolicy`)."""
@@ -327,6 +349,7 @@ class _Rollout:
             self.store(obs, info, range(W))
             ok = np.asarray(info["success"], bool)
             done = np.asarray(term, bool) | np.asarray(trunc, bool)
+            self.render(env, np.nonzero(live)[0])
             self._record_step(live, ok, done, bar)
             if not live.any():
                 break
@@ -370,6 +393,7 @@ class _Rollout:
             if self.cfg["record_frames"]:
                 for s in np.nonzero(reset)[0]:
                     self.frames[int(seeds[s])] = [self.cur["top"][s].copy()]
+            self.render(env, np.nonzero(reset)[0], new=True)
 
     def result(self) -> dict:
         """The :func:`run_episodes` result dict."""
@@ -384,6 +408,8 @@ class _Rollout:
             out["instruction_override"] = cfg["instruction"]
         if cfg["record_frames"]:
             out["frames"] = {s: self.frames[s] for s in sorted(self.frames)}
+        if cfg["render_episodes"]:
+            out["renders"] = {s: self.renders[s] for s in sorted(self.renders)}
         return out
 
 
@@ -392,7 +418,8 @@ def _run(cfg: dict) -> dict:
     from tqdm import tqdm
 
     st = _Rollout(cfg)
-    env = make_vec_env(cfg["task"], cfg["workers"], control=cfg["control"], **cfg["env_kwargs"])
+    view = {"width": cfg["render_size"], "height": cfg["render_size"]} if cfg["render_episodes"] else {}
+    env = make_vec_env(cfg["task"], cfg["workers"], control=cfg["control"], **cfg["env_kwargs"], **view)
     bar = tqdm(total=cfg["episodes"], desc=cfg["task"], unit="ep", file=sys.stderr, disable=not cfg["progress"],
                dynamic_ncols=True)
     try:
@@ -412,7 +439,8 @@ def run_episodes(policy: RolloutPolicy, task: str, episodes: int, *, seed: int =
                  seed_base: int = EVAL_SEED_BASE, workers: int = 2, rotation: float = 0.0,
                  env_kwargs: dict | None = None, control: str | None = None,
                  n_action_steps: int | None = None, device="cpu", record_frames: bool = False,
-                 instruction: str | None = None, progress: bool = False) -> dict:
+                 instruction: str | None = None, progress: bool = False, render_episodes: int = 0,
+                 render_size: int = VIDEO_SIZE) -> dict:
     """Run ``episodes`` seeded closed-loop episodes of ``task`` with ``policy``.
 
     Args:
@@ -431,6 +459,10 @@ def run_episodes(policy: RolloutPolicy, task: str, episodes: int, *, seed: int =
         n_action_steps: actions of each chunk executed open loop (1 .. H); None = the policy's.
         device: torch device of the batch tensors and the noise.
         record_frames: also return every episode's top images.
+        render_episodes: also return, for episodes ``0 .. render_episodes - 1``, frames of the env's
+            render camera (``TabletopEnv(camera=...)``, default top; pass it in ``env_kwargs``) at
+            ``render_size`` px (16 .. ``MAX_RENDER_SIZE``; the env's ``width``/``height``, so ``env_kwargs`` must
+            not set them).  The policy still sees the ``image_size`` observations: no count changes.
         instruction: language ablation -- the policy sees this text instead of each env's own
             instruction (scenes and success checks are unchanged).
         progress: tqdm bar over episodes on stderr.
@@ -444,7 +476,9 @@ def run_episodes(policy: RolloutPolicy, task: str, episodes: int, *, seed: int =
     "seed_base", "rotation_deg", "n_action_steps", "workers" (envs used), "control"}`` plus
     ``"instruction_override"`` when ``instruction`` is given and ``"frames": {scene_seed:
     [top (S, S, 3) uint8, ...]}`` (reset frame + one per step: ``length + 1`` frames) with
-    ``record_frames``.
+    ``record_frames``, and ``"renders": {scene_seed: {"instruction": the env's instruction,
+    "frames": [(render_size, render_size, 3) uint8, ...] (reset frame + one per step)}}`` for the
+    first ``render_episodes`` episodes.
 
     Determinism: identical for any ``workers`` as long as the policy is row-independent; a
     real network's batched kernels may differ in the last float bits between batch sizes,
@@ -452,7 +486,8 @@ def run_episodes(policy: RolloutPolicy, task: str, episodes: int, *, seed: int =
     """
     cfg = _prepare(policy, task, episodes, seed=seed, seed_base=seed_base, workers=workers, rotation=rotation,
                    env_kwargs=env_kwargs, control=control, n_action_steps=n_action_steps, device=device,
-                   record_frames=record_frames, instruction=instruction, progress=progress)
+                   record_frames=record_frames, instruction=instruction, progress=progress,
+                   render_episodes=render_episodes, render_size=render_size)
     return _run(cfg)
 
 
@@ -477,7 +512,8 @@ def evaluate(policy: RolloutPolicy, tasks: str | Iterable[str], episodes: int, *
     if dup:
         raise ValueError(f"tasks lists {dup} more than once")
     defaults = dict(seed=0, seed_base=EVAL_SEED_BASE, workers=2, rotation=0.0, env_kwargs=None, control=None,
-                    n_action_steps=None, device="cpu", record_frames=False, instruction=None, progress=False)
+                    n_action_steps=None, device="cpu", record_frames=False, instruction=None, progress=False,
+                    render_episodes=0, render_size=VIDEO_SIZE)
     unknown = sorted(set(kw) - set(defaults))
     if unknown:
         raise ValueError(f"evaluate: unknown keyword argument(s) {unknown}; expected some of {sorted(defaults)}")
