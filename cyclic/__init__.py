@@ -35,3 +35,26 @@ try:  # pragma: no cover - exercised once the modules exist
     __all__ += list(_grid_all) + list(_image_all)
 except ImportError:  # pragma: no cover
     pass
+
+# group convolutions on pixel grids and tensor products (cyclic.conv, cyclic.tensor)
+from .conv import GroupConv2d, GroupPooling2d, LiftingConv2d, rotate_fields  # noqa: E402
+from .tensor import EquivariantBilinear, TensorProduct, tensor_product  # noqa: E402
+__all__ += ["LiftingConv2d", "GroupConv2d", "GroupPooling2d", "rotate_fields", "TensorProduct",
+            "tensor_product", "EquivariantBilinear"]
+
+# exact blocks for non-regular fields (issue 18): nonlinearities, normalisation, subgroups
+from .nonlin import FourierNonlinearity, GatedNonlinearity, NormNonlinearity, fourier_sampling_matrix  # noqa: E402
+from .norm import EquivariantBatchNorm, EquivariantLayerNorm  # noqa: E402
+from .subgroup import (  # noqa: E402
+    GroupPooling, RestrictedModule, induced_matrices, invariant_pool, quotient_matrices, quotient_rep, restrict,
+    restrict_module,
+)
+__all__ += [
+    "NormNonlinearity", "GatedNonlinearity", "FourierNonlinearity", "fourier_sampling_matrix",
+    "EquivariantBatchNorm", "EquivariantLayerNorm", "restrict", "restrict_module", "RestrictedModule",
+    "quotient_matrices", "quotient_rep", "induced_matrices", "GroupPooling", "invariant_pool",
+]
+
+# whole-model export to plain torch modules (issue 18 item 3, issue 22 item 3)
+from .export import export, is_cyclic_module  # noqa: E402
+__all__ += ["export", "is_cyclic_module"]

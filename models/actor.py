@@ -53,6 +53,14 @@ class TimeEmbedding(nn.Module):
         return self.mlp(timestep_embedding(k, self.dim))
 
 
+def _dense(lin):
+    """``(W, b)`` of an :class:`cyclic.EquivariantLinear` (its built dense matrix and bias) or of the
+    plain ``nn.Linear`` that :func:`cyclic.export` makes of it (the same values)."""
+    if isinstance(lin, nn.Linear):
+        return lin.weight, lin.bias
+    return lin.dense_weight(), lin.dense_bias()
+
+
 def _ctx_mask(mask, heads):
     return None if mask is None else mask.bool()[:, None, None, :]
 
@@ -141,7 +149,7 @@ class EquiActorLayer(nn.Module):
     def _context_kv(self, ctx):
         a, h, u = self.cross, self.heads, self.u
         if self.context == "invariant":
-            W, b = a.v.dense_weight(), a.v.dense_bias()  # (fields*u, ctx_dim); the u rows of a field are equal
+            W, b = _dense(a.v)  # (fields*u, ctx_dim); the u rows of a field are equal
             v = F.linear(ctx, W[::u], None if b is None else b[::u])  # (B, S, fields)
             return _split_heads(a.k(ctx), h), _split_heads(v, h)
         if not isinstance(ctx, tuple):
@@ -149,7 +157,7 @@ class EquiActorLayer(nn.Module):
         reg, inv = ctx  # (B, S1, ctx_fields*u) regular, (B, S2, ctx_fields): the constant fields inv (x) 1_u
         kv = []
         for lin in (a.k, a.v):
-            W, b = lin.dense_weight(), lin.dense_bias()
+            W, b = _dense(lin)
             Ws = W[::u].unflatten(1, (-1, u)).sum(-1)  # (fields, ctx_fields): row sums of the circulant blocks
             const = F.linear(inv, Ws, None if b is None else b[::u]).repeat_interleave(u, dim=-1)
             kv.append(_split_heads(torch.cat([F.linear(reg, W, b), const], 1), h))
@@ -263,7 +271,7 @@ class EquiActor(nn.Module):
         if context.shape[-1] != self.ctx_fields * self.u:
             return self.prepare_context(context, context_mask, inv_context, inv_mask)  # raises
         lift = self.inv_lift[1]
-        W, b = lift.dense_weight(), lift.dense_bias()  # (ctx_fields*u, ctx_dim), the u rows of a field equal
+        W, b = _dense(lift)  # (ctx_fields*u, ctx_dim), the u rows of a field equal
         inv = F.linear(self.inv_lift[0](inv_context), W[::self.u], None if b is None else b[::self.u])
         return (self.ctx_norm(context), inv), self._cat_masks(context, context_mask, inv_context, inv_mask)
 

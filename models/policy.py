@@ -204,7 +204,7 @@ def _to_float_images(x, size: int, name: str) -> torch.Tensor:
         if x.shape[1] != 3:
             raise ValueError(f"{name} float images must be (B, 3, H, W) in [0, 1], got {tuple(x.shape)}")
         x = x.float()
-        if not torch.isfinite(x).all():
+        if _eager() and not torch.isfinite(x).all():
             raise ValueError(f"{name} image contains NaN or inf")
     else:
         raise ValueError(f"{name} images must be uint8 or float, got dtype {x.dtype}")
@@ -230,13 +230,36 @@ def _fit_array(x, name: str, dim: int, rep, ndims) -> torch.Tensor:
     return x
 
 
+def _eager() -> bool:
+    """Whether value checks (NaN/inf, fitted normaliser) run: always except while torch.export traces
+    (there a Python branch on a tensor's value is a data-dependent guard it cannot resolve; the
+    deployed program's caller checks its inputs, models.export; torch.compile graph-breaks on them
+    and still runs them)."""
+    return not torch.compiler.is_exporting()
+
+
+def _encoded_instruction(instruction, B: int, max_len: int):
+    """``(ids (B, L) int64, mask (B, L) bool)`` when ``instruction`` is an already-encoded
+    instruction (a pair of tensors from ``Backbone.encode_text``; L <= max_len), None for text."""
+    if not (isinstance(instruction, tuple) and len(instruction) == 2
+            and all(isinstance(t, torch.Tensor) for t in instruction)):
+        return None
+    ids, mask = instruction
+    if (ids.ndim != 2 or ids.shape[0] != B or mask.shape != ids.shape or ids.dtype != torch.long
+            or mask.dtype != torch.bool or ids.shape[1] > max_len):
+        raise ValueError(f"an encoded instruction must be (ids (B={B}, L) int64, mask (B, L) bool) with "
+                         f"L <= {max_len}, got ids {tuple(ids.shape)} {ids.dtype} and mask {tuple(mask.shape)} "
+                         f"{mask.dtype}")
+    return ids, mask
+
+
 def _tensor(x, name, dtype=torch.float32):
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(np.asarray(x))
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be an array or tensor, got {type(x).__name__}")
     x = x.to(dtype)
-    if x.is_floating_point() and not torch.isfinite(x).all():
+    if x.is_floating_point() and _eager() and not torch.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or inf")
     return x
 
@@ -338,7 +361,7 @@ class Policy(nn.Module):
             t = f[k]
             if not isinstance(t, torch.Tensor) or t.ndim != 3 or t.shape[0] != B:
                 raise ValueError(f"feature {k!r} must be a (B={B}, tokens, dim) tensor, got {tuple(getattr(t, 'shape', ()))}")
-            if not torch.isfinite(t).all():
+            if _eager() and not torch.isfinite(t).all():
                 raise ValueError(f"feature {k!r} contains NaN or inf")
         if self.variant == "equivla":
             z = f["z_eq"]
@@ -359,14 +382,17 @@ class Policy(nn.Module):
     def context(self, features: dict, instruction, B: int):
         """Context for the action head: ``(ctx, ctx_mask, inv_ctx, inv_mask, extra)`` (gradients
         flow through the frozen fusion into psi / psi_inv); ``extra`` = spatial keypoints of the
-        visual tokens (or None)."""
-        if isinstance(instruction, str):
-            instruction = [instruction] * B
-        if len(instruction) != B:
-            raise ValueError(f"got {len(instruction)} instructions for a batch of {B}")
+        visual tokens (or None).  ``instruction``: text (one string, or B of them) or the
+        already-encoded pair ``(ids (B, L) int64, mask (B, L) bool)`` of ``backbone.encode_text``."""
+        encoded = _encoded_instruction(instruction, B, self.backbone.tokenizer.max_len)
+        if encoded is None:
+            if isinstance(instruction, str):
+                instruction = [instruction] * B
+            if len(instruction) != B:
+                raise ValueError(f"got {len(instruction)} instructions for a batch of {B}")
         self._check_features(features, B)
         dev = self._top_mask.device
-        ids, mask = self.backbone.encode_text(list(instruction))
+        ids, mask = encoded if encoded is not None else self.backbone.encode_text(list(instruction))
         ids, mask = ids.to(dev), mask.to(dev)
         if self.variant == "equivla":
             eq, inv, valid, z_ctx = self.perceptor(self.backbone, features["z_eq"], features["z_inv"], features["wrist"],
@@ -427,7 +453,7 @@ class Policy(nn.Module):
         return torch.cat([keypoints, rel.reshape(B, 4)], dim=-1)
 
     def _check_fitted(self):
-        if not bool(self.action_norm.fitted) or not bool(self.state_norm.fitted):
+        if _eager() and (not bool(self.action_norm.fitted) or not bool(self.state_norm.fitted)):
             raise ValueError("normaliser not fitted: call policy.fit_normalizer(states, actions) first")
 
     # ------------------------------------------------------------------ training
