@@ -369,6 +369,7 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
         "action_pad": t(pad).to(device),
         "instruction": [dataset.instructions[dataset.frame_episode[i]] for i in idx],
         **({} if dataset.focus_xy is None else {"focus_xy": t(dataset.focus_xy[idx]).to(device)}),
+        "focus_axis": t(dataset.focus_axis[idx]).to(device),  # NaN rows: no long axis (sim.data.focus_axis)
     }
 
 

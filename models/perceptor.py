@@ -278,11 +278,18 @@ class SpatialKeypoints(nn.Module):
         self.logits = nn.Linear(dim, keypoints)
         self.register_buffer("pos", unit_patch_centers(n), persistent=False)
 
-    def forward(self, z):
+    def weights(self, z):
+        """``(B, N, K)``: the softmax over the N tokens ``z`` ``(B, N, D)`` of every keypoint channel."""
         if z.ndim != 3 or z.shape[1] != self.n * self.n:
             raise ValueError(f"SpatialKeypoints expects tokens (B, {self.n * self.n}, D), got {tuple(z.shape)}")
-        w = self.logits(self.norm(z)).softmax(dim=1)  # (B, N, K)
-        return torch.einsum("bnk,nc->bkc", w, self.pos).flatten(1)  # (B, 2K)
+        return self.logits(self.norm(z)).softmax(dim=1)
+
+    def points(self, w):
+        """``(B, 2K)`` keypoints ``p_c = sum_i w_ci pos_i`` of the weights ``w`` ``(B, N, K)``."""
+        return torch.einsum("bnk,nc->bkc", w, self.pos).flatten(1)
+
+    def forward(self, z):
+        return self.points(self.weights(z))  # (B, 2K)
 
 
 class RegularSpatialKeypoints(nn.Module):

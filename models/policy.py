@@ -72,6 +72,7 @@ VARIANTS = ("baseline", "equiactor", "equivla")
 GROUNDINGS = ("none", "fused")  # EquiVLA perception: the paper's, or language-grounded (PolicyConfig.grounding)
 
 
+AXIS_REP = "2xR2"  # axis_aux: (cos 2 yaw, sin 2 yaw) of the object to move and of its destination
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
 
 
@@ -112,6 +113,10 @@ class PolicyConfig:
     focus_aux: bool = config_field(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
     focus_relative: bool = config_field(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
     focus_oracle: bool = config_field(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
+    axis_aux: bool = config_field(False, "beyond the paper: read the long-axis orientation (rho_2) of the named object and "
+                                  "destination from the token features pooled by the keypoints' attention, train it "
+                                  "against (cos 2 yaw, sin 2 yaw) (sim.data.focus_axis) and feed it to the action head "
+                                  "(needs keypoints; EquiVLA needs grounding=fused)")
     grounding: str = config_field("", "EquiVLA's language grounding: none (the paper's perception) | fused (beyond "
                                   "the paper: the fusion sees the aligned frame-averaged tokens; a per-token language "
                                   "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
@@ -142,6 +147,10 @@ class PolicyConfig:
         if self.focus_aux and not self.keypoints:
             raise ValueError("focus_aux needs keypoints > 0 (it reads the keypoints); with keypoints=0 "
                              "switch it off (train.py: --no-focus-aux --no-focus-relative)")
+        if self.axis_aux and not self.keypoints:
+            raise ValueError("axis_aux needs keypoints > 0 (it pools the tokens with the keypoints' attention)")
+        if self.axis_aux and self.variant == "equivla" and self.grounding != "fused":
+            raise ValueError("axis_aux on EquiVLA needs grounding='fused' (its invariant keypoint attention)")
 
 
 def _is_int(v) -> bool:
@@ -184,6 +193,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
+    "axis_aux": ("bool", None),
     "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
@@ -287,6 +297,9 @@ class Policy(nn.Module):
         # grounding="fused" adds K rho_1 keypoints of the fused frame-averaged tokens (invariant
         # logits, so exactly equivariant positions where tau is exact)
         kp_rep = f"{2 * K}xreg" + (f" + {K}xR1" if c.grounding == "fused" else "") if c.variant == "equivla" else f"{K}xR1"
+        # axis_aux appends the predicted long-axis orientations of the object and destination
+        # (two rho_2 vectors, AXIS_REP) to the keypoints
+        kp_rep += f" + {AXIS_REP}" if c.axis_aux else ""
         self.keypoint_rep = Rep(kp_rep, self.u) if K else None
         # what the action head's state token receives: the keypoints, and with focus_relative the
         # two predicted focus points relative to the gripper (2 more rho_1 vectors)
@@ -308,7 +321,16 @@ class Policy(nn.Module):
                                        context="invariant", ctx_dim=Dc, extra_rep=head_extra, **common)
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
-                                         ctx_dim=Dc, extra_dim=(2 * K + 4 * c.focus_relative) if K else 0, **common)
+                                         ctx_dim=Dc, extra_dim=(self.keypoint_rep.dim + 4 * c.focus_relative) if K else 0,
+                                         **common)
+        # axis_aux: K attention-pooled token features -> two rho_2 vectors; equivariant for
+        # EquiVLA (pooled regular fields: invariant attention weights permute with the tokens)
+        self.axis_head = None
+        if c.axis_aux:
+            if c.variant == "equivla":
+                self.axis_head = EquivariantLinear(Rep.regular(self.u, K * c.fields), Rep(AXIS_REP, self.u))
+            else:
+                self.axis_head = nn.Linear(K * Dc, Rep(AXIS_REP, self.u).dim)
         if c.context_pos:
             # position of each top-image context token (patch_position_features): equivariant
             # (rep POSITION_REP -> regular fields) for EquiVLA, a plain linear map otherwise.
@@ -324,7 +346,7 @@ class Policy(nn.Module):
         self.focus_head = None
         if c.focus_aux:
             if c.variant == "baseline":
-                self.focus_head = nn.Linear(2 * K, 4)
+                self.focus_head = nn.Linear(self.keypoint_rep.dim, 4)
             else:
                 self.focus_head = EquivariantLinear(self.keypoint_rep, Rep("2xR1", self.u))
         self.register_buffer("_top_mask", circular_mask(backbone.image_size), persistent=False)
@@ -402,13 +424,21 @@ class Policy(nn.Module):
                 eq = self.token_gate(eq, grounded)
             extra = self.keypoint_head(eq) if self.keypoint_head is not None else None
             if self.ground_keypoints is not None:
-                extra = torch.cat([extra, self.ground_keypoints(grounded)], dim=-1)
+                w = self.ground_keypoints.weights(grounded)  # (B, N, K) invariant logits: permute with tau(g)
+                extra = torch.cat([extra, self.ground_keypoints.points(w)], dim=-1)
+                if self.axis_head is not None:  # K pooled regular fields (B, K * C * u) -> 2 x rho_2
+                    extra = torch.cat([extra, self.axis_head(torch.einsum("bnk,bnf->bkf", w, eq).flatten(1))], -1)
             if self.config.context_pos:
                 eq = eq + self.ctx_pos(self._pos_feats)[None]
             return eq, None, inv, valid, extra
         z = self.backbone.fuse(self.psi(features["tokens"]), features["wrist"], ids, mask)
         N = features["tokens"].shape[1]
-        extra = self.keypoint_head(z[:, :N]) if self.keypoint_head is not None else None
+        extra = None
+        if self.keypoint_head is not None:
+            w = self.keypoint_head.weights(z[:, :N])  # (B, N, K)
+            extra = self.keypoint_head.points(w)
+            if self.axis_head is not None:
+                extra = torch.cat([extra, self.axis_head(torch.einsum("bnk,bnf->bkf", w, z[:, :N]).flatten(1))], -1)
         if self.config.context_pos:
             z = torch.cat([z[:, :N] + self.ctx_pos(self._pos_feats)[None], z[:, N:]], dim=1)
         nv = N + features["wrist"].shape[1]
@@ -493,6 +523,7 @@ class Policy(nn.Module):
         extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
         an = self.action_norm.normalize(a)
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
+        axis = self._axis_loss(kp, batch.get("focus_axis"), an.device)
         if n > 1:  # sample j of observation b sits at row b * n + j
             rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
             ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))
@@ -505,7 +536,24 @@ class Policy(nn.Module):
         if aux is not None:
             info["focus_loss"] = float(aux.detach())
             loss = loss + focus_weight * aux
+        if axis is not None:
+            info["axis_loss"] = float(axis.detach())
+            loss = loss + focus_weight * axis
         return loss, info
+
+    def _axis_loss(self, kp, focus_axis, device):
+        """The axis head's auxiliary loss (``None`` without an axis head or ``focus_axis``): half
+        the mean squared error of the predicted ``(cos 2 yaw, sin 2 yaw)`` rows (the last
+        ``AXIS_REP`` entries of ``kp``) against ``focus_axis`` (B, 2, 2), over the rows that are
+        defined (finite: objects with a long axis, :func:`sim.data.focus_axis`)."""
+        if self.axis_head is None or focus_axis is None:
+            return None
+        B = kp.shape[0]
+        tgt = torch.as_tensor(np.asarray(focus_axis, np.float32) if not isinstance(focus_axis, torch.Tensor)
+                              else focus_axis).to(device).reshape(B, 2, 2)
+        ok = torch.isfinite(tgt).all(-1)                                        # (B, 2)
+        se = ((kp[:, -4:].reshape(B, 2, 2) - torch.nan_to_num(tgt)) ** 2).sum(-1)
+        return (se * ok).sum() / (2 * ok.sum()).clamp_min(1)
 
     def _focus_loss(self, kp, s_raw, focus_xy, focus_near: float, device):
         """The focus head's auxiliary loss (``None`` without a focus head or ``focus_xy``): half the

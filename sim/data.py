@@ -539,6 +539,31 @@ def _pad_object_slots(cols: dict) -> None:
                                               np.nan, c.dtype)], axis=1) for c in cols[k]]
 
 
+def focus_axis(object_yaw: np.ndarray, episode_tasks: list, frame_episode: np.ndarray) -> np.ndarray:
+    """``(N, 2, 2)`` float32 orientation targets of the object to move and its destination (rows,
+    as ``focus_xy``): ``(cos 2 yaw, sin 2 yaw)`` -- a rho_2 vector, defined for objects with a
+    long axis (``scene.KINDS[kind]["yaw_period"] == pi``: bar, marker) -- and NaN for every other
+    kind (a square block's axis is ambiguous by pi/2, a pad has none).
+
+    ``object_yaw`` (N, K) radians; ``episode_tasks`` the task name of each episode;
+    ``frame_episode`` (N,) the episode of each frame.  Rotating a scene by theta adds theta to
+    every yaw, so the rows rotate by 2 theta (rho_2)."""
+    from . import scene as S
+    from .env import task_spec
+    out = np.full((len(frame_episode), 2, 2), np.nan, np.float32)
+    for name in sorted(set(episode_tasks)):
+        try:
+            spec = task_spec(name)
+        except ValueError:  # not one of the simulator's tasks (an imported dataset): no targets
+            continue
+        frames = np.isin(frame_episode, [e for e, t in enumerate(episode_tasks) if t == name])
+        for row, slot in enumerate((spec.mover, spec.dest)):
+            if S.KINDS[spec.kinds[slot]]["yaw_period"] == math.pi:
+                y = 2 * object_yaw[frames, slot].astype(np.float64)
+                out[frames, row] = np.stack([np.cos(y), np.sin(y)], -1)
+    return out
+
+
 class DemoDataset:
     """Training samples from one or more dataset directories.
 
@@ -596,6 +621,7 @@ class DemoDataset:
         self.episode_length = np.array(lengths, np.int64)
         self.frame_episode = np.repeat(np.arange(len(starts)), lengths)
         self.instructions, self.tasks, self.seeds = instr, tasks, seeds
+        self.focus_axis = focus_axis(self.object_yaw, tasks, self.frame_episode)
 
     def __len__(self) -> int:
         return len(self.frame_episode)

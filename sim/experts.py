@@ -87,7 +87,7 @@ class Expert:
         cur = self._cur(obs)
         p, yaw = self._obj(info, self.spec.mover)
         kind = self.spec.kinds[self.spec.mover]
-        period = math.pi / 2 if kind == "block" else math.pi
+        period = S.KINDS[kind]["yaw_period"]
         self.grasp_yaw = _nearest_yaw(yaw, period, cur[3])
         xy = p[:2] + rot2(yaw) @ self.grasp_eps
         if kind == "bar":  # noise only across the bar's short axis is harmful; keep it small

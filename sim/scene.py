@@ -34,12 +34,14 @@ FINGER_HALF = (0.012, 0.006, 0.025)  # x (along jaw), y (thickness), z
 FINGER_MAX = 0.04              # each finger travels 0 .. FINGER_MAX -> gap 0 .. 0.08
 MAX_WIDTH = 2 * FINGER_MAX
 
-# Object kinds: geometry, collision, mass and the clearance radius used when sampling layouts.
+# Object kinds: geometry, collision, mass and the clearance radius used when sampling layouts;
+# ``yaw_period``: the object looks the same turned by this angle about z (a square block pi/2,
+# a bar or marker pi: they have a long axis), None for a round pad (no orientation).
 KINDS = {
-    "block": dict(radius=0.036, height=BLOCK_HALF),
-    "bar": dict(radius=0.062, height=BAR_HALF[2]),
-    "pad": dict(radius=PAD_HALF[0], height=PAD_HALF[1]),
-    "marker": dict(radius=MARKER_HALF[0], height=MARKER_HALF[2]),
+    "block": dict(radius=0.036, height=BLOCK_HALF, yaw_period=math.pi / 2),
+    "bar": dict(radius=0.062, height=BAR_HALF[2], yaw_period=math.pi),
+    "pad": dict(radius=PAD_HALF[0], height=PAD_HALF[1], yaw_period=None),
+    "marker": dict(radius=MARKER_HALF[0], height=MARKER_HALF[2], yaw_period=math.pi),
 }
 
 COLORS = {

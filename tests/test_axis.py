@@ -1,0 +1,135 @@
+"""Long-axis orientation readout (``PolicyConfig.axis_aux``, issue 20 item 2: why `align` fails).
+
+The targets (:func:`sim.data.focus_axis`) are rho_2 vectors; the EquiVLA readout pools regular
+token fields with invariant attention weights, so it must be exactly equivariant wherever the
+grounded EquiVLA is (C_4 end to end, the quarter turns of C_8 on rendered scenes), and its two
+vectors must turn by 2 g theta when the scene turns by g.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.equivariance import epsilon_eq
+from models.policy import AXIS_REP, PolicyConfig, build_policy
+from sim.data import focus_axis
+from sim.env import TASK_SPECS
+
+from test_grounding import BK, _obs, _policy, _scenes
+
+
+def _axis(p, obs):
+    """The axis head's two rho_2 vectors ``(B, 2, 2)`` for observations ``obs``."""
+    with torch.no_grad():
+        f = p.encode_frames(obs["top"], obs["wrist"])
+        kp = p.context(f, obs["instruction"], len(obs["instruction"]))[-1]
+    return kp[:, -4:].reshape(-1, 2, 2)
+
+
+def _rot(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s], [s, c]], dtype=torch.float32)
+
+
+# ----------------------------------------------------------------------------- targets
+def test_focus_axis_targets_are_rho2_and_only_for_long_objects():
+    rng = np.random.default_rng(0)
+    tasks = ["align", "place", "align", "stack"]
+    lengths = [3, 2, 4, 2]
+    frame_episode = np.repeat(np.arange(4), lengths)
+    K = 5
+    yaw = rng.uniform(-math.pi, math.pi, (len(frame_episode), K)).astype(np.float32)
+    out = focus_axis(yaw, tasks, frame_episode)
+    assert out.shape == (len(frame_episode), 2, 2) and out.dtype == np.float32
+    spec = TASK_SPECS["align"]
+    al = np.isin(frame_episode, [0, 2])
+    for row, slot in enumerate((spec.mover, spec.dest)):  # bar and marker: (cos 2 yaw, sin 2 yaw)
+        np.testing.assert_allclose(out[al, row, 0], np.cos(2 * yaw[al, slot]), atol=1e-6)
+        np.testing.assert_allclose(out[al, row, 1], np.sin(2 * yaw[al, slot]), atol=1e-6)
+    assert np.isnan(out[~al]).all()           # blocks (ambiguous by pi/2) and pads (round): undefined
+    # a scene rotated by theta (every yaw + theta) turns each row by 2 theta; a half turn keeps it
+    for theta in (0.3, math.pi / 2, math.pi):
+        rotated = focus_axis(yaw + theta, tasks, frame_episode)
+        R = np.array([[math.cos(2 * theta), -math.sin(2 * theta)], [math.sin(2 * theta), math.cos(2 * theta)]])
+        np.testing.assert_allclose(rotated[al], out[al] @ R.T, atol=1e-5)
+    # a task name the simulator does not know (an imported dataset): no targets, no error
+    assert np.isnan(focus_axis(yaw[:3], ["someone-elses-task"], np.zeros(3, np.int64))).all()
+
+
+# ----------------------------------------------------------------------------- equivariance
+def test_axis_readout_c4_exact_end_to_end():
+    p = _policy(4, control="absolute", axis_aux=True)
+    assert str(p.keypoint_rep).endswith(AXIS_REP)
+    r = epsilon_eq(p, _obs())
+    assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
+
+
+@pytest.mark.parametrize("u", [4, 8])
+def test_axis_vectors_turn_by_twice_the_quarter_turn_of_rendered_scenes(u):
+    """Scenes rotated by the exact quarter turns g: the two predicted axes turn by R(2 g theta)
+    (a half turn of the axis, i.e. they flip sign, for every quarter turn)."""
+    p, obs = _policy(u, control="absolute", axis_aux=True), _scenes()
+    a0 = _axis(p, obs)
+    assert a0.abs().max() > 1e-3                   # not trivially zero
+    q = u // 4
+    for g in range(q, u, q):
+        ag = _axis(p, p.rotate_observation(obs, g))
+        torch.testing.assert_close(ag, a0 @ _rot(2 * 2 * math.pi * g / u).T, atol=1e-5, rtol=1e-5)
+
+
+def test_axis_readout_exact_on_every_quarter_turn_of_c8_scenes():
+    p, obs = _policy(8, control="absolute", axis_aux=True), _scenes()
+    r = epsilon_eq(p, obs, elements=[2, 4, 6])
+    assert r["max"] <= 1e-5 * r["scale"], r
+
+
+# ----------------------------------------------------------------------------- training
+@pytest.mark.parametrize("variant", ["equivla", "equiactor", "baseline"])
+def test_axis_loss_trains_the_axis_head_and_ignores_undefined_rows(variant):
+    torch.manual_seed(0)
+    p = build_policy(variant, 4, control="absolute", fields=4, depth=1, heads=2, horizon=4, n_action_steps=4,
+                     keypoints=2, backbone_kwargs=BK, axis_aux=True)
+    p.fit_normalizer(torch.randn(200, 6) * 0.3, torch.randn(200, p.action_dim) * 0.1)
+    obs = _obs(B=2)
+    nan = float("nan")
+    tgt = torch.tensor([[[1.0, 0.0], [nan, nan]], [[0.0, 1.0], [0.6, 0.8]]])
+    batch = dict(obs, actions=torch.randn(2, 4, p.action_dim) * 0.1, focus_xy=torch.randn(2, 2, 2) * 0.1,
+                 focus_axis=tgt)
+    torch.manual_seed(1)
+    loss, info = p(batch)
+    assert math.isfinite(info["axis_loss"]) and info["axis_loss"] > 0
+    loss.backward()
+    grads = [prm.grad for prm in p.axis_head.parameters() if prm.grad is not None]
+    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
+    # the undefined row does not enter the loss: changing its (NaN) target changes nothing
+    p.zero_grad()
+    with torch.no_grad():
+        pred = p.context(p.encode_frames(obs["top"], obs["wrist"]), obs["instruction"], 2)[-1][:, -4:].reshape(2, 2, 2)
+    ok = torch.isfinite(tgt).all(-1)
+    expect = (((pred - torch.nan_to_num(tgt)) ** 2).sum(-1) * ok).sum() / (2 * ok.sum())
+    torch.manual_seed(1)
+    _, info2 = p(dict(batch, focus_axis=torch.nan_to_num(tgt, nan=5.0).where(ok[..., None], torch.tensor(nan))))
+    assert info2["axis_loss"] == pytest.approx(float(expect), rel=1e-5)
+    # without targets in the batch the loss is simply absent
+    _, info3 = p({k: v for k, v in batch.items() if k != "focus_axis"})
+    assert "axis_loss" not in info3
+
+
+def test_axis_aux_is_validated_and_off_by_default():
+    assert PolicyConfig().axis_aux is False
+    with pytest.raises(ValueError, match="axis_aux needs keypoints"):
+        PolicyConfig(axis_aux=True, keypoints=0, focus_aux=False, focus_relative=False)
+    with pytest.raises(ValueError, match="grounding='fused'"):
+        PolicyConfig(variant="equivla", grounding="none", axis_aux=True)
+
+
+def test_axis_policy_saves_and_loads(tmp_path):
+    from models.policy import from_pretrained, save_pretrained
+    p = _policy(4, control="absolute", axis_aux=True)
+    save_pretrained(p, tmp_path / "pol")
+    q = from_pretrained(tmp_path / "pol")
+    assert q.config.axis_aux and q.axis_head is not None
+    obs = _obs(B=2)
+    noise = torch.randn(2, *p.chunk_shape)
+    torch.testing.assert_close(q.predict_action_chunk(obs, noise=noise), p.predict_action_chunk(obs, noise=noise))
