@@ -198,6 +198,27 @@ POLICY_RULES = {
 }
 
 
+# LeRobot's observation keys -> ours (the same names sim.lerobot.DEFAULT_KEYS writes; models
+# does not import sim, so tests/test_lerobot.py checks the two agree)
+LEROBOT_KEYS = {"observation.images.top": "top", "observation.images.wrist": "wrist",
+                "observation.state": "state", "task": "instruction"}
+
+
+def from_lerobot_batch(batch: dict) -> dict:
+    """A LeRobot-style batch (keys :data:`LEROBOT_KEYS`, images float ``(B, 3, H, W)`` in [0, 1]
+    or uint8 ``(B, H, W, 3)``, ``task`` a string or B strings) as the policy's own observation
+    dict; a batch with our keys is returned unchanged.  Mixing the two raises ``ValueError``."""
+    if not any(k in batch for k in LEROBOT_KEYS if k.startswith("observation.")):
+        return batch
+    ours = [v for v in LEROBOT_KEYS.values() if v in batch]
+    if ours:
+        raise ValueError(f"observation mixes LeRobot keys with the policy's own keys {ours}")
+    missing = [k for k in LEROBOT_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"LeRobot-style observation lacks {missing} (needs {list(LEROBOT_KEYS)})")
+    return {v: batch[k] for k, v in LEROBOT_KEYS.items()}
+
+
 def _to_float_images(x, size: int, name: str) -> torch.Tensor:
     """uint8 (B, H, W, 3) or float (B, 3, H, W) in [0, 1] -> float32 (B, 3, H, W)."""
     if isinstance(x, np.ndarray):
@@ -590,7 +611,11 @@ class Policy(nn.Module):
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, noise=None, features=None) -> torch.Tensor:
         """Action chunk ``(B, H, A)`` in raw units; ``noise`` ``(B, H, A)`` normalised-space
-        initial sample (default randn); Euler integration of k: 0 -> 1 in ``flow_steps`` steps."""
+        initial sample (default randn); Euler integration of k: 0 -> 1 in ``flow_steps`` steps.
+        ``obs`` uses our keys (``top``, ``wrist``, ``state``, ``instruction``) or LeRobot's
+        (:data:`LEROBOT_KEYS`: ``observation.images.top`` float ``(B, 3, H, W)`` in [0, 1], ...,
+        ``task``)."""
+        obs = from_lerobot_batch(obs)
         self._check_fitted()
         s = self._state(obs["state"])
         B = s.shape[0]
@@ -622,7 +647,9 @@ class Policy(nn.Module):
     @torch.no_grad()
     def select_action(self, obs: dict) -> torch.Tensor:
         """Next action ``(B, A)`` (or ``(A,)`` for an unbatched obs); re-plans every
-        ``n_action_steps`` steps from :meth:`predict_action_chunk`."""
+        ``n_action_steps`` steps from :meth:`predict_action_chunk`.  Our keys or LeRobot's
+        (:func:`from_lerobot_batch`); call :meth:`reset` at the start of every episode."""
+        obs = from_lerobot_batch(obs)
         single = np.ndim(obs["state"]) == 1
         if single:
             obs = {"top": np.asarray(obs["top"])[None], "wrist": np.asarray(obs["wrist"])[None],

@@ -174,3 +174,4 @@ def test_command_line(shared, tmp_path, capsys):
     first = capsys.readouterr().out.strip()
     L.main(["import", "--src", str(src), "--cache-dir", str(tmp_path / "c")])
     assert capsys.readouterr().out.strip() == first and D.read_index(first)["source"]["lerobot"] == str(src.resolve())
+
