@@ -1,14 +1,19 @@
 """cyclic: a from-scratch toolkit for C_u-equivariant deep learning in pure PyTorch.
 
-Group, representations (trivial, irreps, regular, direct sums), weight-tied
+Group, representations (direct sums of blocks: trivial, irreps, 2-D rotations and the
+regular rep, which is a ``Block`` but not an irrep; ``Irrep`` is the historic alias), weight-tied
 equivariant linear maps, transformer blocks in regular feature space, patch-grid
 token permutations with their representation defect, image rotation, and an
 equivariance checker.  Conventions: features last; a regular field block is laid
 out ``(..., channels, u)`` flattened (group index fastest); g = k is the
-counter-clockwise rotation by 2*pi*k/u.  See docs/walkthrough.md.
+counter-clockwise rotation by 2*pi*k/u.  Representations are the one currency: every
+module exposes ``in_rep`` / ``out_rep``, checks its input width, has ``check_equivariance()``
+and is built from its reps (``RegularLayerNorm.from_rep(rep)``, ...; the integer
+signatures still work); :func:`compose` chains modules checking ``out_rep == in_rep``.
+See docs/walkthrough.md.
 """
 from .group import CyclicGroup, check_element, check_order
-from .reps import Irrep, Rep, regular_to_irreps_basis
+from .reps import Block, Irrep, Rep, regular_to_irreps_basis
 from .linear import EquivariantLinear, RegularLinear, hom_basis
 from .nn import (
     GroupPool, InvariantQKAttention, PointwiseNonlinearity, RegularAdaLayerNorm, RegularLayerNorm,
@@ -19,7 +24,7 @@ from .check import EquivarianceResult, check_equivariance
 __version__ = "0.1.0"
 
 __all__ = [
-    "CyclicGroup", "check_order", "check_element", "Irrep", "Rep", "regular_to_irreps_basis",
+    "CyclicGroup", "check_order", "check_element", "Block", "Irrep", "Rep", "regular_to_irreps_basis",
     "EquivariantLinear", "RegularLinear", "hom_basis", "GroupPool", "InvariantQKAttention",
     "PointwiseNonlinearity", "RegularAdaLayerNorm", "RegularLayerNorm", "RegularMLP",
     "RegularMultiheadAttention", "from_fields", "to_fields", "EquivarianceResult", "check_equivariance",
@@ -54,6 +59,10 @@ __all__ += [
     "EquivariantBatchNorm", "EquivariantLayerNorm", "restrict", "restrict_module", "RestrictedModule",
     "quotient_matrices", "quotient_rep", "induced_matrices", "GroupPooling", "invariant_pool",
 ]
+
+# typed composition: chains whose in_rep/out_rep are checked where built (issue 18 item 1)
+from .sequential import Sequential, compose  # noqa: E402
+__all__ += ["Sequential", "compose"]
 
 # whole-model export to plain torch modules (issue 18 item 3, issue 22 item 3)
 from .export import export, is_cyclic_module  # noqa: E402

@@ -96,13 +96,34 @@ def assemble(parts, dim: int, like: torch.Tensor) -> torch.Tensor:
 
 
 class RepModule(nn.Module):
-    """Base class: a module from ``in_rep`` to ``out_rep`` (both :class:`cyclic.Rep` of
-    the same C_u) with an input check and :meth:`check_equivariance`."""
+    """Base class of every typed module of :mod:`cyclic`: a map from ``in_rep`` to
+    ``out_rep`` (both :class:`cyclic.Rep` of the same C_u).
 
-    def _set_reps(self, in_rep: Rep, out_rep: Rep) -> None:
+    Contract: ``f(rho_in(g) x) = rho_out(g) f(x)`` for every g in C_u, with ``x`` of
+    shape ``(..., in_rep.dim)`` (features last, any leading dims; regular fields laid out
+    ``(..., channels, u)`` flattened) and ``f(x)`` of shape ``(..., out_rep.dim)``.
+
+    Provides, in one place for all modules:
+
+    * the attributes ``in_rep``, ``out_rep`` (``None`` only for the two rep-agnostic legacy
+      forms ``PointwiseNonlinearity(fn)`` and ``GroupPool(u)``) and ``u``;
+    * :meth:`_check_input`: ``ValueError`` naming the module, the expected and the actual
+      shape when the last axis does not match ``in_rep``;
+    * :meth:`check_equivariance`: :func:`cyclic.check_equivariance` over every group
+      element on seeded random input.  Modules with a sequence axis or extra inputs
+      (attention context, adaLN conditioning) override :meth:`_equivariance_inputs`.
+    """
+
+    def _set_reps(self, in_rep: Rep | None, out_rep: Rep | None) -> None:
+        if in_rep is None and out_rep is None:  # rep-agnostic legacy form: no reps, no checks
+            self.in_rep = self.out_rep = None
+            return
         for name, r in (("in_rep", in_rep), ("out_rep", out_rep)):
             if not isinstance(r, Rep):
                 raise ValueError(f"{type(self).__name__}: {name} must be a cyclic.Rep, got {type(r).__name__}")
+        if in_rep.u != out_rep.u:
+            raise ValueError(f"{type(self).__name__}: in_rep is a representation of C_{in_rep.u}, out_rep of "
+                             f"C_{out_rep.u}")
         self.in_rep, self.out_rep, self.u = in_rep, out_rep, in_rep.u
 
     def _check_input(self, x) -> None:
@@ -116,21 +137,96 @@ class RepModule(nn.Module):
         if not x.is_floating_point():
             raise ValueError(f"{name} expected a floating-point tensor, got dtype {x.dtype}")
 
+    # -- equivariance check ------------------------------------------------------------------
+    def _equivariance_inputs(self, probe, batch: int, gen: torch.Generator, dtype):
+        """The checks to run: a list of ``(fn, in_action, out_action, x)``, each handed to
+        :func:`cyclic.check_equivariance`.  Default: ``probe`` itself on ``(batch,
+        in_rep.dim)``; overridden by modules with a sequence axis or extra inputs."""
+        return [(probe, self.in_rep, self.out_rep, self.in_rep.randn(batch, generator=gen, dtype=dtype))]
+
     @torch.no_grad()
     def check_equivariance(self, batch: int = 4, dtype=torch.float64, seed: int = 0,
                            x: torch.Tensor | None = None) -> EquivarianceResult:
-        """Run :func:`cyclic.check_equivariance` on a float copy of this module (in its
+        """Verify the contract ``f(rho_in(g) x) = rho_out(g) f(x)`` for every g in C_u.
+
+        Runs :func:`cyclic.check_equivariance` on a ``dtype`` copy of this module (in its
         current train/eval mode; the module itself and its running statistics are not
-        touched) over every element of C_u, on seeded random input ``(batch, in_rep.dim)``
-        (or ``x``).  Returns the :class:`cyclic.EquivarianceResult` (truthy when passed)."""
+        touched) over every element of C_u, on seeded random input of ``batch`` samples
+        (or on ``x``, which replaces the main input; extra inputs -- attention context,
+        adaLN conditioning -- are still drawn at random).  Returns the
+        :class:`cyclic.EquivarianceResult` (truthy when passed; the worst one when the
+        module has several checks, e.g. self- and cross-attention)."""
+        if self.in_rep is None or self.out_rep is None:
+            raise ValueError(f"{type(self).__name__} was built without a representation (the rep-agnostic legacy "
+                             f"form), so there is nothing to check against; build it with "
+                             f"{type(self).__name__}.from_rep(rep, ...)")
         probe = copy.deepcopy(self).to(dtype)
         gen = torch.Generator().manual_seed(seed)
-        if x is None:
-            x = self.in_rep.randn(batch, generator=gen, dtype=dtype)
-        return check_equivariance(probe, self.in_rep, self.out_rep, x=x.to(dtype))
+        worst = None
+        for fn, act_in, act_out, x0 in self._equivariance_inputs(probe, batch, gen, dtype):
+            if x is not None:
+                x0 = _replace_main(x0, x.to(dtype))
+            res = check_equivariance(fn, act_in, act_out, x=x0, u=self.u)
+            if worst is None or res.max_rel > worst.max_rel:
+                worst = res
+        return worst
 
     def extra_repr(self) -> str:
+        if getattr(self, "in_rep", None) is None:
+            return "rep-agnostic (legacy form, no in_rep/out_rep)"
         return f"in_rep={self.in_rep}, out_rep={self.out_rep}, u={self.u}"
+
+
+def _replace_main(x0, x):
+    """``x`` in place of the main input of a check input (a tensor, or a tuple whose first
+    entry is the main input)."""
+    return (x, *x0[1:]) if isinstance(x0, tuple) else x
+
+
+def same_rep(a: Rep, b: Rep) -> bool:
+    """Whether two reps are the same representation *in the same coordinates*: same C_u
+    and the same block sequence once adjacent terms of one block are merged
+    (``"2xreg + 3xreg"`` equals ``"5xreg"``; ``"1x0 + 1xreg"`` does not equal
+    ``"1xreg + 1x0"``)."""
+    return isinstance(a, Rep) and isinstance(b, Rep) and a.u == b.u and _merged(a) == _merged(b)
+
+
+def _merged(rep: Rep):
+    out = []
+    for m, blk in rep.terms:
+        if out and out[-1][1] == blk:
+            out[-1] = (out[-1][0] + m, blk)
+        else:
+            out.append((m, blk))
+    return out
+
+
+def regular_fields(rep, who: str, what: str = "rep") -> int:
+    """The number of regular fields of ``rep``; ``ValueError`` naming ``who`` and the
+    offending terms unless ``rep`` is a :class:`cyclic.Rep` made only of regular fields."""
+    if not isinstance(rep, Rep):
+        raise ValueError(f"{who}: {what} must be a cyclic.Rep, got {type(rep).__name__}")
+    bad = [f"{m}x{b.token()}" for m, b in rep.terms if b.kind != "reg"]
+    if bad or not rep.terms:
+        why = f"it has the non-regular terms {' + '.join(bad)}" if bad else "it is empty"
+        raise ValueError(f"{who} acts on regular fields only: {what} must be a sum of regular fields like "
+                         f"Rep('4xreg', u={rep.u}), but {what} = {str(rep) or '(empty)'} and {why} (for mixed "
+                         f"representations see cyclic.EquivariantLinear, cyclic.EquivariantLayerNorm, "
+                         f"cyclic.NormNonlinearity)")
+    return rep.num_regular_fields
+
+
+def trivial_dim(rep, who: str, what: str, u: int) -> int:
+    """The dimension of ``rep`` if it is a :class:`cyclic.Rep` of C_u made only of trivial
+    blocks (token ``"0"``), else ``ValueError`` naming ``who``; an int passes through."""
+    if not isinstance(rep, Rep):
+        return rep
+    bad = [f"{m}x{b.token()}" for m, b in rep.terms if not (b.kind == "irrep" and b.w == 0)]
+    if bad or rep.u != u:
+        why = f"it has the non-trivial terms {' + '.join(bad)}" if bad else f"it is a rep of C_{rep.u}"
+        raise ValueError(f"{who}: {what} must be invariant, a Rep of trivial fields like Rep('16x0', u={u}), but "
+                         f"{what} = {rep} and {why}")
+    return rep.dim
 
 
 def check_fn(fn, who: str):

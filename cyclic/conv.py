@@ -458,6 +458,7 @@ class GroupPooling2d(nn.Module):
         self.in_rep, self.out_rep = Rep.regular(self.u, self.fields), Rep.trivial(self.u, self.fields)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., fields*u, H, W)`` -> ``(..., fields, H, W)``: max or mean over each field's u channels."""
         if not isinstance(x, torch.Tensor) or x.ndim < 3 or x.shape[-3] != self.fields * self.u:
             raise ValueError(f"GroupPooling2d expects (..., {self.fields * self.u}, H, W) ({self.fields} regular "
                              f"fields of C_{self.u}), got {tuple(getattr(x, 'shape', ()))}")

@@ -38,6 +38,7 @@ fields ``(..., C, u)`` flattened, feature maps ``(..., C, H, W)``):
                                                  ``kernel()`` and the bias repeated over u, reshaping any
                                                  leading dims to one batch axis as the source does
 ``GroupPooling2d``                               :class:`PlainGroupPooling2d`
+``Sequential`` (typed chain, :func:`compose`)    ``nn.Sequential`` of the converted members
 ===============================================  =============================================
 
 Outputs equal the source's to float round-off; for the layers CPU inference runs on the dense
@@ -72,6 +73,7 @@ Limits (each raises a clear error rather than exporting something different):
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 from typing import List, Optional
 
 import torch
@@ -108,6 +110,7 @@ class PythonFunction(nn.Module):
         self.fn = fn
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``fn(x)``, shape kept."""
         return self.fn(x)
 
     def __prepare_scriptable__(self):
@@ -171,6 +174,7 @@ class PlainAdaLayerNorm(nn.Module):
         self.proj = proj
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """``x`` ``(..., L, C*u)``, ``cond`` ``(..., cond_dim)`` or ``(..., L, cond_dim)`` -> ``(..., L, C*u)``."""
         _check_last(x, self.fields * self.u, "PlainAdaLayerNorm x")
         _check_last(cond, self.cond_dim, "PlainAdaLayerNorm cond")
         lead = cond.shape[:-1]
@@ -212,6 +216,7 @@ class PlainMultiheadAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, context: Optional[torch.Tensor] = None,
                 attn_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``x`` ``(..., L, dim)``, ``context`` ``(..., S, kv_dim)`` or None (self-attention) -> ``(..., L, dim)``."""
         if x.dim() < 2:
             raise ValueError("PlainMultiheadAttention expected a sequence (..., L, dim), got {}".format(x.shape))
         if context is None:
@@ -243,6 +248,7 @@ class PlainInvariantQKAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, context: torch.Tensor,
                 attn_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``x`` ``(..., L, fields*u)``, ``context`` ``(..., S, ctx_dim)`` -> ``(..., L, fields*u)``."""
         if x.dim() < 2 or context.dim() != x.dim() or context.shape[:-2] != x.shape[:-2]:
             raise ValueError("PlainInvariantQKAttention expected x (..., L, dim) and context (..., S, ctx_dim) with "
                              "the same leading dims, got {} and {}".format(x.shape, context.shape))
@@ -262,6 +268,7 @@ class PlainGroupPool(nn.Module):
         self.u, self.mode = u, mode
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., C*u)`` -> ``(..., C)``."""
         if x.dim() == 0 or x.shape[-1] % self.u != 0:
             raise ValueError("PlainGroupPool expected (..., C*{}), got {}".format(self.u, x.shape))
         f = x.unflatten(-1, (x.shape[-1] // self.u, self.u))
@@ -302,6 +309,7 @@ class PlainNormNonlinearity(nn.Module):
         self.register_buffer("inv", inv)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., dim)`` -> ``(..., dim)``."""
         _check_last(x, self.dim, "PlainNormNonlinearity")
         vals: List[torch.Tensor] = []
         for p in self.parts:
@@ -327,6 +335,7 @@ class PlainGatedNonlinearity(nn.Module):
         self.gate_fn, self.scalar_fn = gate_fn, scalar_fn
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., in_dim)`` -> ``(..., out_dim)``."""
         _check_last(x, self.in_dim, "PlainGatedNonlinearity")
         vals: List[torch.Tensor] = []
         if self.has_gated:
@@ -353,6 +362,7 @@ class PlainFourierNonlinearity(nn.Module):
         self.fn = fn
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., dim)`` -> ``(..., dim)``."""
         _check_last(x, self.dim, "PlainFourierNonlinearity")
         A, Ap = self.A.to(x.dtype), self.Ap.to(x.dtype)
         xc = x.index_select(-1, self.perm).unflatten(-1, (self.channels, self.band_dim))
@@ -386,6 +396,7 @@ class PlainEquivariantLayerNorm(nn.Module):
         self.register_buffer("inv", _inverse(torch.cat(order)) if self.dim else torch.zeros(0, dtype=torch.long))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., dim)`` -> ``(..., dim)``."""
         _check_last(x, self.dim, "PlainEquivariantLayerNorm")
         if self.dim == 0:
             return x.clone()
@@ -455,6 +466,7 @@ class PlainEquivariantBatchNorm(nn.Module):
         self.register_buffer("inv", _inverse(torch.cat(order)) if self.dim else torch.zeros(0, dtype=torch.long))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., dim)`` -> ``(..., dim)`` with the running statistics (eval mode only)."""
         if self.training:
             raise RuntimeError("PlainEquivariantBatchNorm (cyclic.export) runs with running statistics only: call "
                                ".eval() (train the cyclic EquivariantBatchNorm, then export)")
@@ -501,6 +513,7 @@ class PlainGroupPooling(nn.Module):
         self.register_buffer("inv", _inverse(torch.cat(order)) if order else torch.zeros(0, dtype=torch.long))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., dim)`` -> ``(..., fields)``."""
         _check_last(x, self.dim, "PlainGroupPooling")
         vals: List[torch.Tensor] = []
         if self.counts[0] > 0:
@@ -530,6 +543,7 @@ class PlainRestricted(nn.Module):
         self.register_buffer("Qo", Qo.clone())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., in_dim)`` -> ``(..., out_dim)``: ``module(x @ Qi) @ Qo^T``."""
         _check_last(x, self.Qi.shape[0], "PlainRestricted")
         Qi = self.Qi.to(device=x.device, dtype=x.dtype)
         Qo = self.Qo.to(device=x.device, dtype=x.dtype)
@@ -550,6 +564,7 @@ class PlainTensorProduct(nn.Module):
         self.register_buffer("coef", coef.to(torch.float64).clone())
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``x`` ``(..., x_dim)``, ``y`` ``(..., y_dim)`` -> ``(..., out_dim)``."""
         _check_last(x, self.x_dim, "PlainTensorProduct x")
         _check_last(y, self.y_dim, "PlainTensorProduct y")
         c = self.coef.to(device=x.device, dtype=torch.promote_types(x.dtype, y.dtype))
@@ -566,6 +581,7 @@ class PlainBilinear(nn.Module):
         self.tp, self.linear = tp, linear
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``linear(tp(x, y))``."""
         return self.linear(self.tp(x, y))
 
 
@@ -581,6 +597,7 @@ class PlainConv2d(nn.Module):
         self.in_channels = conv.in_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., C_in, H, W)`` -> ``(..., C_out, H', W')``."""
         if x.dim() < 3 or x.shape[-3] != self.in_channels:
             raise ValueError("PlainConv2d expected a feature map (..., {}, H, W), got {}".format(self.in_channels,
                                                                                                x.shape))
@@ -597,6 +614,7 @@ class PlainGroupPooling2d(nn.Module):
         self.fields, self.u, self.mode = fields, u, mode
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., fields*u, H, W)`` -> ``(..., fields, H, W)``."""
         if x.dim() < 3 or x.shape[-3] != self.fields * self.u:
             raise ValueError("PlainGroupPooling2d expected (..., {}, H, W), got {}".format(self.fields * self.u,
                                                                                          x.shape))
@@ -604,6 +622,7 @@ class PlainGroupPooling2d(nn.Module):
         return f.amax(-3) if self.mode == "max" else f.mean(-3)
 
 
+#: the plain module classes :func:`export` produces; :func:`is_cyclic_module` is False for them
 PLAIN_CLASSES = (PythonFunction, PlainAdaLayerNorm, PlainMultiheadAttention, PlainInvariantQKAttention, PlainGroupPool,
                  _FieldPart, PlainNormNonlinearity, PlainGatedNonlinearity, PlainFourierNonlinearity,
                  PlainEquivariantLayerNorm, PlainEquivariantBatchNorm, PlainGroupPooling, PlainRestricted,
@@ -621,7 +640,7 @@ def is_cyclic_module(m) -> bool:
 # --------------------------------------------------------------------------------------- conversion
 def _plain(m, memo):
     """The plain replacement of the cyclic module ``m`` (None when ``m`` is not a cyclic module)."""
-    from . import conv, linear, nn as cnn, nonlin, norm, subgroup, tensor
+    from . import conv, linear, nn as cnn, nonlin, norm, sequential, subgroup, tensor
     if isinstance(m, linear.EquivariantLinear):
         return _linear(m)
     if isinstance(m, cnn.RegularLayerNorm):
@@ -697,6 +716,8 @@ def _plain(m, memo):
         return PlainConv2d(c)
     if isinstance(m, conv.GroupPooling2d):
         return PlainGroupPooling2d(m.fields, m.u, m.mode)
+    if isinstance(m, sequential.Sequential):  # the typed chain: a plain nn.Sequential, same keys
+        return nn.Sequential(OrderedDict((k, _convert(c, memo)) for k, c in m._modules.items()))
     if is_cyclic_module(m):
         raise ValueError(f"cyclic.export has no plain form for {type(m).__module__}.{type(m).__name__}; "
                          f"handled: {', '.join(HANDLED)}")
@@ -707,7 +728,7 @@ HANDLED = ("EquivariantLinear", "RegularLinear", "RegularLayerNorm", "RegularAda
            "RegularMLP", "RegularMultiheadAttention", "InvariantQKAttention", "GroupPool", "NormNonlinearity",
            "GatedNonlinearity", "FourierNonlinearity", "EquivariantLayerNorm", "EquivariantBatchNorm", "GroupPooling",
            "RestrictedModule", "TensorProduct", "EquivariantBilinear", "LiftingConv2d", "GroupConv2d",
-           "GroupPooling2d")
+           "GroupPooling2d", "Sequential")
 
 
 def _convert(m: nn.Module, memo: dict) -> nn.Module:

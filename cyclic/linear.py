@@ -70,17 +70,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ._fields import RepModule, regular_fields
 from .group import check_int
-from .reps import Irrep, Rep, _canonical_rows
+from .reps import Block, Rep, _canonical_rows
 
 __all__ = ["EquivariantLinear", "RegularLinear", "hom_basis", "circulant_expand", "fourier_regular_linear",
            "auto_path", "fixed_subspace_basis", "PATHS"]
 
+#: the execution paths ``path=`` of :class:`EquivariantLinear` accepts (module docstring)
 PATHS = ("auto", "dense", "fourier")
 
 
 @lru_cache(maxsize=None)
-def _hom_basis_np(kin: Irrep, kout: Irrep, u: int) -> np.ndarray:
+def _hom_basis_np(kin: Block, kout: Block, u: int) -> np.ndarray:
     Min, Mout = kin.matrices(u), kout.matrices(u)
     di, do = Min.shape[-1], Mout.shape[-1]
     if kin.kind == "reg" and kout.kind == "reg":
@@ -109,7 +111,7 @@ def _hom_basis_np(kin: Irrep, kout: Irrep, u: int) -> np.ndarray:
     return out
 
 
-def hom_basis(in_block: Irrep, out_block: Irrep, u: int, dtype=torch.float64) -> torch.Tensor:
+def hom_basis(in_block: Block, out_block: Block, u: int, dtype=torch.float64) -> torch.Tensor:
     """Basis of Hom_G(block_in, block_out), shape ``(n_basis, d_out, d_in)``: every
     ``B = basis[k]`` satisfies ``B rho_in(g) = rho_out(g) B`` for all g.
 
@@ -117,10 +119,10 @@ def hom_basis(in_block: Irrep, out_block: Irrep, u: int, dtype=torch.float64) ->
     the range of the Reynolds projector (see the module docstring), computed in float64
     (exact to float64 round-off, ~1e-16) and then cast once to ``dtype``.
 
-    >>> from cyclic.reps import Irrep
-    >>> hom_basis(Irrep("irrep", 0), Irrep("reg"), 4)[0, :, 0]   # broadcast
+    >>> from cyclic.reps import Block
+    >>> hom_basis(Block("irrep", 0), Block("reg"), 4)[0, :, 0]   # broadcast
     tensor([1., 1., 1., 1.], dtype=torch.float64)
-    >>> hom_basis(Irrep("irrep", 1), Irrep("irrep", 2), 8).shape[0]   # Schur: no map
+    >>> hom_basis(Block("irrep", 1), Block("irrep", 2), 8).shape[0]   # Schur: no map
     0
     """
     return torch.tensor(_hom_basis_np(in_block, out_block, u), dtype=dtype)
@@ -398,12 +400,14 @@ def _check_layer_args(in_rep, out_rep, bias) -> None:
         raise ValueError(f"bias must be True or False, got {bias!r}")
 
 
-class EquivariantLinear(nn.Module):
+class EquivariantLinear(RepModule):
     """Equivariant linear layer ``y = W x + b`` from ``in_rep`` to ``out_rep``.
 
     Input ``(..., in_rep.dim)`` with any number of leading dims (none included), output
     ``(..., out_rep.dim)``; regular fields are laid out ``(..., channels, u)`` flattened
-    (group index fastest).  Contract: ``f(rho_in(g) x) = rho_out(g) f(x)`` for every g.
+    (group index fastest).  Contract: ``f(rho_in(g) x) = rho_out(g) f(x)`` for every g;
+    ``in_rep`` / ``out_rep`` are attributes and :meth:`check_equivariance` verifies the
+    contract over all of C_u (:class:`cyclic._fields.RepModule`, shared by every module).
 
     Parameters (one ``state_dict`` in train and eval mode; the bases are
     non-persistent buffers recomputed from the reps):
@@ -746,11 +750,34 @@ def _autocast_available(dev: str) -> bool:
     return dev in ("cpu", "cuda") if check is None else bool(check(dev))
 
 
-def RegularLinear(in_fields: int, out_fields: int, u: int, bias: bool = True, path: str = "auto") -> EquivariantLinear:
+def RegularLinear(in_fields: int | Rep, out_fields: int | Rep, u: int | None = None, bias: bool = True,
+                  path: str = "auto") -> EquivariantLinear:
     """Shorthand for ``EquivariantLinear(Rep(f"{in_fields}xreg", u), Rep(f"{out_fields}xreg", u))``:
     the block-circulant regular -> regular layer, input ``(..., in_fields*u)`` (fields laid
     out ``(..., in_fields, u)``), output ``(..., out_fields*u)``, with
     ``f(rho_reg(g) x) = rho_reg(g) f(x)``; ``path`` as in :class:`EquivariantLinear`
-    (``"dense"``, ``"fourier"`` or ``"auto"``).  ``in_fields``, ``out_fields``: integers >= 1."""
+    (``"dense"``, ``"fourier"`` or ``"auto"``).
+
+    ``in_fields``, ``out_fields``: all-regular :class:`Rep` of one C_u (canonical:
+    ``RegularLinear(in_rep, out_rep)``, ``u`` omitted or equal to their order; any other rep
+    raises ``ValueError`` -- :class:`EquivariantLinear` takes those), or integers >= 1 with
+    ``u`` the group order (legacy).  Either way the layer's reps are ``Rep.regular(u, n)``
+    and the parameters are the same."""
+    if isinstance(in_fields, Rep) or isinstance(out_fields, Rep):
+        reps = [r for r in (in_fields, out_fields) if isinstance(r, Rep)]
+        if len(reps) != 2:
+            raise ValueError(f"RegularLinear: pass both in_rep and out_rep as cyclic.Rep (or both as integers with "
+                             f"u), got {type(in_fields).__name__} and {type(out_fields).__name__}")
+        if in_fields.u != out_fields.u:
+            raise ValueError(f"RegularLinear: in_rep is a representation of C_{in_fields.u}, out_rep of "
+                             f"C_{out_fields.u}")
+        if u is not None and (isinstance(u, bool) or not isinstance(u, int) or u != in_fields.u):
+            raise ValueError(f"RegularLinear: built from reps of C_{in_fields.u}, which fix u; got u={u!r} as well")
+        u = in_fields.u
+        in_fields = regular_fields(in_fields, "RegularLinear", "in_rep")
+        out_fields = regular_fields(out_fields, "RegularLinear", "out_rep")
+    elif u is None:
+        raise ValueError("RegularLinear(in_fields, out_fields, u) needs the group order u (or build from "
+                         "representations: RegularLinear(Rep.regular(u, C_in), Rep.regular(u, C_out)))")
     in_fields, out_fields = check_int(in_fields, "in_fields"), check_int(out_fields, "out_fields")
     return EquivariantLinear(Rep.regular(u, in_fields), Rep.regular(u, out_fields), bias=bias, path=path)

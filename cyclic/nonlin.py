@@ -100,6 +100,7 @@ class NormNonlinearity(RepModule):
             self.register_parameter("pointwise_bias", None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., rep.dim)`` -> ``(..., rep.dim)``."""
         self._check_input(x)
         lay, parts = self.layout, []
         nb, pb = self.norm_bias, self.pointwise_bias
@@ -168,6 +169,7 @@ class GatedNonlinearity(RepModule):
         self._free = torch.tensor([f[1] for f in free], dtype=torch.long)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., rep.dim + n)`` (fields, then the n gates) -> ``(..., rep.dim)``."""
         self._check_input(x)
         dev = x.device
         parts = []
@@ -274,6 +276,7 @@ class FourierNonlinearity(RepModule):
         return self.N % self.u == 0
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., rep.dim)`` -> ``(..., rep.dim)``: ``A^+ fn(A x_c)`` per channel c."""
         self._check_input(x)
         A, Ap = const(self, "A", self._A, x), const(self, "Ap", self._Ap, x)
         xc = x[..., self._perm.to(x.device)].unflatten(-1, (self.channels, self.band_dim))  # (..., C, K)

@@ -109,6 +109,8 @@ class EquivariantBatchNorm(_FieldNorm):
         self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
 
     def reset_running_stats(self) -> None:
+        """Reset the running statistics: ``running_mean`` to 0, ``running_var`` and
+        ``running_sq`` to 1, ``num_batches_tracked`` to 0 (as ``nn.BatchNorm1d``)."""
         self.running_mean.zero_()
         self.running_var.fill_(1.0)
         if self.running_sq is not None:
@@ -116,6 +118,8 @@ class EquivariantBatchNorm(_FieldNorm):
         self.num_batches_tracked.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., rep.dim)`` -> ``(..., rep.dim)``; batch statistics (and running update) in training mode,
+        running statistics in eval mode."""
         self._check_input(x)
         lay, t, r = self.layout, self.n_t, self.n_r
         if self.training and x[..., 0].numel() < 2 and (t or self.n_n):
@@ -180,6 +184,7 @@ class EquivariantLayerNorm(_FieldNorm):
         super().__init__(rep, eps, affine)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., rep.dim)`` -> ``(..., rep.dim)``, statistics per token."""
         self._check_input(x)
         lay, t, r, D = self.layout, self.n_t, self.n_r, self.in_rep.dim
         if D == 0:

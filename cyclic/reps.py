@@ -12,7 +12,12 @@ in a compact spec string (in the spirit of e3nn's ``Irreps``):
                reducible otherwise (R1 of C_2 is two copies of the sign rep).
                Physical vectors use it: an (x, y) offset is "R1" for every u.
 ``"reg"``      the regular rep rho_reg: R^u with rho_reg(g) cyclically shifting the
-               coordinates, (rho_reg(g) x)[j] = x[(j - g) mod u].
+               coordinates, (rho_reg(g) x)[j] = x[(j - g) mod u].  It is *reducible*:
+               it contains every irrep rho_w once (see :meth:`Rep.multiplicities`).
+
+Each token is a :class:`Block` (kind ``"irrep"``, ``"rot"`` or ``"reg"``); only
+``"irrep"`` blocks are irreducible (:meth:`Block.is_irreducible`).  ``Irrep`` is the
+historic name of ``Block``, an alias kept for existing code.
 
 A spec is a sum of ``MULTxTOKEN`` terms, in vector order, e.g.
 ``"3x0 + 2x1 + 1x2 + 4xreg"``.  A block of multiplicity m occupies m*d
@@ -41,17 +46,28 @@ import torch
 
 from .group import check_element, check_int, check_order
 
-__all__ = ["Irrep", "Rep", "regular_to_irreps_basis", "block_matrix"]
+__all__ = ["Block", "Irrep", "Rep", "regular_to_irreps_basis", "block_matrix"]
 
 
 @dataclass(frozen=True)
-class Irrep:
-    """One building block of a representation spec (not necessarily irreducible
-    for kind ``"rot"``; see the module docstring).
+class Block:
+    """One building block of a representation spec: a term ``m x TOKEN`` of a
+    :class:`Rep` is ``m`` copies of one ``Block``.
+
+    A block is *not* necessarily irreducible: kind ``"irrep"`` is the real irrep rho_w
+    (irreducible), kind ``"rot"`` the 2-D rotation ``R_w`` (reducible when w = 0 or
+    2w = 0 mod u, see the module docstring) and kind ``"reg"`` the u-dimensional regular
+    representation, which is the direct sum of all irreps (never irreducible for u > 1).
+    :meth:`is_irreducible` tells which.
 
     Attributes:
         kind: ``"irrep"`` (rho_w), ``"rot"`` (R_w, 2-D rotation at frequency w) or ``"reg"``.
         w: the frequency (ignored for ``"reg"``; stored as 0).
+
+    >>> Block.regular().dim(8), Block.regular().is_irreducible(8)
+    (8, False)
+    >>> Block.irrep(1).is_irreducible(8), Block.rot(4).is_irreducible(8)
+    (True, False)
     """
 
     kind: str
@@ -59,8 +75,35 @@ class Irrep:
 
     def __post_init__(self):
         if self.kind not in ("irrep", "rot", "reg"):
-            raise ValueError(f"Irrep kind must be 'irrep', 'rot' or 'reg', got {self.kind!r}")
+            raise ValueError(f"Block kind must be 'irrep', 'rot' or 'reg', got {self.kind!r}")
         object.__setattr__(self, "w", 0 if self.kind == "reg" else check_int(self.w, "frequency w", 0))
+
+    # -- named constructors -------------------------------------------------------------
+    @classmethod
+    def irrep(cls, w: int) -> "Block":
+        """The real irrep rho_w (token ``"w"``), 0 <= w <= u//2."""
+        return cls("irrep", w)
+
+    @classmethod
+    def rot(cls, w: int) -> "Block":
+        """The 2-D rotation block ``R_w`` (token ``"Rw"``), any w >= 0."""
+        return cls("rot", w)
+
+    @classmethod
+    def regular(cls) -> "Block":
+        """The regular representation (token ``"reg"``): u coordinates, cyclically shifted."""
+        return cls("reg")
+
+    def is_irreducible(self, u: int) -> bool:
+        """Whether the block is an irreducible (real) representation of C_u: rho_w always;
+        ``R_w`` only when ``w mod u`` is neither 0 nor u/2; the regular block only for u = 1
+        (where it is the trivial rep)."""
+        u = check_order(u)
+        if self.kind == "irrep":
+            return True
+        if self.kind == "reg":
+            return u == 1
+        return self.w % u != 0 and 2 * (self.w % u) != u
 
     def dim(self, u: int) -> int:
         """Dimension of the block for the group order u."""
@@ -71,11 +114,21 @@ class Irrep:
         return 1 if (self.w == 0 or 2 * self.w == u) else 2
 
     def token(self) -> str:
+        """The spec token of the block: ``"reg"``, ``"Rw"`` or the frequency ``"w"``."""
         return {"reg": "reg", "rot": f"R{self.w}", "irrep": f"{self.w}"}[self.kind]
 
     def matrices(self, u: int) -> np.ndarray:
         """All matrices of the block, float64 array (u, d, d); entry g is rho(g)."""
         return _block_matrices(self.kind, self.w, u)
+
+
+#: Historic name of :class:`Block`, kept so existing code (``Irrep("reg")``,
+#: ``isinstance(b, Irrep)``, ``from cyclic import Irrep``) works unchanged: it is the same
+#: class, so instances, equality, hashing and ``isinstance`` are identical.  The name is
+#: misleading -- a block need not be irreducible (the regular one never is for u > 1) --
+#: so new code says ``Block``; :meth:`Block.is_irreducible` answers the question the old
+#: name begged.
+Irrep = Block
 
 
 @lru_cache(maxsize=None)
@@ -100,7 +153,7 @@ def _block_matrices(kind: str, w: int, u: int) -> np.ndarray:
 _TERM = re.compile(r"^\s*(?:(\d+)\s*x\s*)?(reg|R\d+|\d+)\s*$")
 
 
-def _parse(spec: str, u: int) -> tuple[tuple[int, Irrep], ...]:
+def _parse(spec: str, u: int) -> tuple[tuple[int, Block], ...]:
     if not isinstance(spec, str):
         raise ValueError(f"a representation spec must be a string like '2x0 + 1x1 + 4xreg', got {spec!r}")
     terms = []
@@ -116,9 +169,9 @@ def _parse(spec: str, u: int) -> tuple[tuple[int, Irrep], ...]:
         mult = int(m.group(1)) if m.group(1) is not None else 1
         tok = m.group(2)
         if tok == "reg":
-            block = Irrep("reg")
+            block = Block("reg")
         elif tok.startswith("R"):
-            block = Irrep("rot", int(tok[1:]))
+            block = Block("rot", int(tok[1:]))
         else:
             w = int(tok)
             if w > u // 2:
@@ -126,7 +179,7 @@ def _parse(spec: str, u: int) -> tuple[tuple[int, Irrep], ...]:
                     f"irrep frequency w must satisfy 0 <= w <= u//2 = {u // 2} for C_{u}, got w={w} in {spec!r} "
                     f"(rho_w and rho_(u-w) are equivalent; use 'R{w}' for a 2-D rotation at frequency {w})"
                 )
-            block = Irrep("irrep", w)
+            block = Block("irrep", w)
         if mult > 0:
             terms.append((mult, block))
     return tuple(terms)
@@ -187,6 +240,7 @@ class Rep:
 
     @property
     def num_regular_fields(self) -> int:
+        """Number of regular fields (the total multiplicity of ``reg`` terms)."""
         return sum(m for m, b in self.terms if b.kind == "reg")
 
     def __str__(self) -> str:

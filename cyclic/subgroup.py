@@ -127,6 +127,7 @@ class RestrictedModule(RepModule):
         self._Qi, self._Qo = Qi, Qo
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., in_rep.dim)`` -> ``(..., out_rep.dim)`` (restricted reps): ``module(x @ Q_in) @ Q_out^T``."""
         self._check_input(x)
         Qi, Qo = self._Qi.to(x), self._Qo.to(x)  # signed permutations: exact in any dtype
         return self.module(x @ Qi) @ Qo.T
@@ -214,6 +215,7 @@ class GroupPooling(RepModule):
         self._set_reps(rep, Rep.trivial(rep.u, len(lay.fields)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., rep.dim)`` -> ``(..., F)``: one invariant per field."""
         self._check_input(x)
         lay, parts = self.layout, []
         if lay.count("trivial"):

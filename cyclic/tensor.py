@@ -58,14 +58,14 @@ import torch
 from torch import nn
 
 from .linear import EquivariantLinear
-from .reps import Irrep, Rep
+from .reps import Block, Rep
 
 __all__ = ["tensor_product", "TensorProduct", "EquivariantBilinear"]
 
 _S = 1.0 / math.sqrt(2.0)
 
 
-def _canonical(b: Irrep, u: int) -> list[tuple[int, np.ndarray]]:
+def _canonical(b: Block, u: int) -> list[tuple[int, np.ndarray]]:
     """A non-regular block as canonical irreps: list of (w, Q) with Q (d_w, d_block),
     ``Q rho_block(g) = rho_w(g) Q``; the Q's stack to an orthogonal matrix."""
     if b.kind == "irrep":
@@ -94,7 +94,7 @@ def _fold(f: int, u: int, rows: np.ndarray) -> list[tuple[int, np.ndarray]]:
 def _irrep_pair(a: int, b: int, u: int) -> list[tuple[int, np.ndarray]]:
     """rho_a (x) rho_b as canonical pieces (w, C) with C (d_w, d_a * d_b) acting on the
     row-major outer product vec(x y^T)."""
-    da, db = Irrep("irrep", a).dim(u), Irrep("irrep", b).dim(u)
+    da, db = Block("irrep", a).dim(u), Block("irrep", b).dim(u)
     if da == 1 and db == 1:
         return [(0 if a == b else u // 2, np.ones((1, 1)))]   # characters in {1, (-1)^g}
     if da == 1 or db == 1:
@@ -110,7 +110,7 @@ def _irrep_pair(a: int, b: int, u: int) -> list[tuple[int, np.ndarray]]:
     return _fold(a + b, u, s) + _fold(a - b, u, d)
 
 
-def _block_pair(bx: Irrep, by: Irrep, u: int):
+def _block_pair(bx: Block, by: Block, u: int):
     """Pieces (key, C) of bx (x) by with C (d_piece, dx * dy) on vec(x y^T); key is the
     canonical irrep frequency w, or "reg" for a regular field."""
     dx, dy = bx.dim(u), by.dim(u)
@@ -232,6 +232,8 @@ class TensorProduct(nn.Module):
         return D
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``x`` ``(..., x_rep.dim)``, ``y`` ``(..., y_rep.dim)`` (broadcastable leading dims) -> ``(...,
+        out_rep.dim)``."""
         self.x_rep.check(x, "x")
         self.y_rep.check(y, "y")
         c = self.coefficients(torch.promote_types(x.dtype, y.dtype), x.device)
@@ -271,4 +273,5 @@ class EquivariantBilinear(nn.Module):
         self.linear = EquivariantLinear(self.tp.out_rep, out_rep, bias=bias)
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``x`` ``(..., x_rep.dim)``, ``y`` ``(..., y_rep.dim)`` -> ``(..., out_rep.dim)``: ``linear(tp(x, y))``."""
         return self.linear(self.tp(x, y))
