@@ -20,10 +20,18 @@ from . import scene as S
 from .env import MAX_DXY, MAX_DYAW, MAX_DZ, TabletopEnv, rot2, task_spec, wrap_angle
 
 
-#: metres (lo, hi): how far beside the object a ``miss_first`` expert plans its first grasp,
+#: metres (lo, hi): how far beside a block a ``miss_first`` expert plans its first grasp,
 #: along the jaws -- beyond a block's half-size plus a finger's half-length (2.5 + 1.2 cm), so
 #: the fingers close beside it
 MISS_OFFSET = (0.042, 0.055)
+
+
+def miss_offset_range(kind: str) -> tuple:
+    """``MISS_OFFSET`` for an object of ``kind``: longer by how much further than a block the
+    object reaches along the jaws (a bar is grasped across its short axis, so the jaws lie along
+    its 6 cm half-length; with a block's offset the fingers would still close on the bar)."""
+    along = S.BAR_HALF[0] if kind == "bar" else S.BLOCK_HALF
+    return tuple(m + along - S.BLOCK_HALF for m in MISS_OFFSET)
 
 
 def _nearest_yaw(base: float, period: float, current: float) -> float:
@@ -70,7 +78,8 @@ class Expert:
         # every other draw: the rest of the episode's noise is that of the same seed without it.
         self.miss_offset = None
         if self.miss_first:
-            d, side = float(rng.uniform(*MISS_OFFSET)), float(rng.choice([-1.0, 1.0]))
+            d = float(rng.uniform(*miss_offset_range(self.spec.kinds[self.spec.mover])))
+            side = float(rng.choice([-1.0, 1.0]))
             self.miss_offset = np.array([side * d, 0.0])
         self._plan_grasp(obs, info)
 

@@ -15,7 +15,7 @@ from sim.env import rot2
 from sim.experts import MISS_OFFSET
 
 
-@pytest.mark.parametrize("task", ["place", "pick_place", "stack"])
+@pytest.mark.parametrize("task", ["place", "pick_place", "stack", "align"])
 def test_recovery_episode_starts_closed_on_nothing_and_succeeds(task):
     env = sim.TabletopEnv(task, control="absolute", start_radius=0.1)
     for seed in (sim.RECOVERY_SEED_BASE, sim.RECOVERY_SEED_BASE + 1):
