@@ -9,6 +9,7 @@
 #   QUEUE=abs bash experiments/reproduce.sh    # only table 1c, absolute control (two queues; abs-a / abs-b: one)
 #   QUEUE=tasks bash experiments/reproduce.sh  # only table 1b, the four-task policies (two queues;
 #                                              # tasks-a / tasks-b: one) and their focus diagnostic
+#   QUEUE=align bash experiments/reproduce.sh  # only table 1f: single-task `align` runs and their failure modes
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
 # `place` runs (tables 1-6): one block, one pad, relative control, 100 demos, 2000 steps, lr 6e-4,
@@ -155,8 +156,31 @@ main_job() {
   result "$R/success-ablation-grounded-norec-s0.json" success --run runs/ablation-grounded-norec-s0 --episodes 50 --workers 1
 }
 
+# Table 1f: single-task `align` runs (their own backbone, pretrained on align the first time),
+# with and without the long-axis readout; the failure-mode diagnostic runs the episodes
+# `eval.py success --seed-base 900000` runs (validation scenes) and measures each one.  No
+# recovery demonstrations: the runs were made before the bar's miss offset was fixed (with a
+# block's offset all 50 align recovery demos failed, so the seed-0 runs had none either).
+failures() {
+  local f="$R/failures-$(basename "$1").jsonl"
+  [ -s "$f" ] && return 0
+  python3 -m experiments.diagnostics.failure_modes --run "$1" --episodes 50 --seed-base 900000 > "$f.tmp" 2> "$f.err" \
+    && mv "$f.tmp" "$f" && rm -f "$f.err" || echo "FAILED: failure modes of $1 (see $f.err)"
+}
+align_job() {
+  local s a
+  for s in 0 1; do
+    for a in "" axis; do
+      local run=runs/align-grounded${a:+-$a}-s$s
+      COMMON="" train $run --task align --backbone checkpoints/backbone-align.safetensors --seed $s \
+        --recovery-episodes 0 --eval-episodes 0 ${a:+--axis-aux} && failures $run
+    done
+  done
+}
+
 case "${QUEUE:-all}" in
   main) main_job ;;
+  align) align_job ;;
   a) place_setup; queue_a ;;
   b) place_setup; queue_b ;;
   abs) place_setup; abs_a & abs_b & wait ;;
@@ -167,7 +191,7 @@ case "${QUEUE:-all}" in
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, or unset for all)" >&2; exit 2 ;;
 esac
-case "${QUEUE:-all}" in tasks*|main) ;; *) place_analyses ;; esac
+case "${QUEUE:-all}" in tasks*|main|align) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -89,6 +89,12 @@ def end_losses(run, last=10):
             f" (step {rows[-1]['step']})")
 
 
+def end_mean(run, key, last=10):
+    """Mean of ``key`` over the last ``last`` rows of the run's metrics log that have it, or None."""
+    vals = [r[key] for r in metrics_rows(run) if key in r][-last:]
+    return sum(vals) / len(vals) if vals else None
+
+
 def focus_table(d, tasks, seed=1):
     """Open-loop focus diagnostic of the four-task runs (``focus-all-V-sS-TASK.json``, printed by
     ``python3 -m experiments.diagnostics.diagnose_policy --data data/TASK-heldout``): median error of the focus head's
@@ -237,6 +243,50 @@ def _table_grounded(d: Path) -> None:
                   f"{train_time(run)} |")
 
 
+ALIGN_RUNS = (("grounded", "EquiVLA, grounded perception"),
+              ("grounded-axis", "EquiVLA, grounded perception + long-axis readout (`--axis-aux`)"))
+
+
+def failure_summary(d: Path, run: str):
+    """The summary line of ``failures-RUN.jsonl`` (``experiments.diagnostics.failure_modes``), or None."""
+    f = d / f"failures-{run}.jsonl"
+    if not f.exists():
+        return None
+    last = [json.loads(x) for x in f.read_text().splitlines() if x.strip()][-1]
+    return last.get("summary")
+
+
+def _table_align(d: Path) -> None:
+    """Table 1f: why `align` fails, and the long-axis readout: success and failure modes of
+    single-task `align` runs on validation scenes (``failure_modes --seed-base 900000``)."""
+    print("\n### 1f. `align`: success and failure modes on validation scenes (single-task runs, 50 episodes "
+          "per seed; Wilson 95% CI)\n")
+    rows = [(k, name, s, failure_summary(d, f"align-{k}-s{s}")) for k, name in ALIGN_RUNS for s in (0, 1)]
+    if not any(r[-1] for r in rows):
+        print("(not produced yet)")
+        return
+    print("| method | seed | success | never lifted | released off the marker | released misaligned (> 10 deg) | "
+          "first grasp: yaw error, median (deg) | first grasp: offset along / across the jaws, median (cm) | "
+          "last release: distance / axis error, median | axis loss at the end | training loop wall time |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
+    for k, name, s, m in rows:
+        if not m:
+            print(f"| {name} | {s} | - | - | - | - | - | - | - | - | - |")
+            continue
+        o, n = m["outcomes"], m["episodes"]
+        g, r = m["first_grasp_median"], m["last_release_median"]
+        axis = end_mean(f"align-{k}-s{s}", "axis_loss")
+        print(f"| {name} | {s} | {cell((o.get('success', 0), n))} | {o.get('never_lifted', 0)} | "
+              f"{o.get('released_off', 0)} | {o.get('released_misaligned', 0)} | {g['yaw_err_deg']} | "
+              f"{g['along_cm']} / {g['across_cm']} | {r['dist_cm']} cm / {r['yaw_err_deg']} deg | "
+              f"{'-' if axis is None else f'{axis:.3f}'} | {train_time(f'align-{k}-s{s}')} |")
+    for k, name in ALIGN_RUNS:
+        ms = [failure_summary(d, f"align-{k}-s{s}") for s in (0, 1)]
+        parts = [(m["outcomes"].get("success", 0), m["episodes"]) for m in ms if m]
+        if len(parts) == 2:
+            print(f"| {name} | pooled | {cell(pooled(parts))} | | | | | | | | |")
+
+
 def _table_language(d: Path) -> None:
     """Table 1d: the language ablation on ``place`` (and the garbled-instruction era's runs)."""
     old = d / "v3-garbled"
@@ -314,6 +364,7 @@ def main():
     _table_absolute(d)
     _table_language(d)
     _table_grounded(d)
+    _table_align(d)
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
     _table_equivariance(d)

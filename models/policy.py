@@ -117,6 +117,8 @@ class PolicyConfig:
                                   "destination from the token features pooled by the keypoints' attention, train it "
                                   "against (cos 2 yaw, sin 2 yaw) (sim.data.focus_axis) and feed it to the action head "
                                   "(needs keypoints; EquiVLA needs grounding=fused)")
+    axis_attention: int = config_field(0, "with axis_aux: pool the tokens with this many attention channels of "
+                                       "their own (invariant logits) instead of the keypoints' attention (0)")
     grounding: str = config_field("", "EquiVLA's language grounding: none (the paper's perception) | fused (beyond "
                                   "the paper: the fusion sees the aligned frame-averaged tokens; a per-token language "
                                   "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
@@ -149,6 +151,8 @@ class PolicyConfig:
                              "switch it off (train.py: --no-focus-aux --no-focus-relative)")
         if self.axis_aux and not self.keypoints:
             raise ValueError("axis_aux needs keypoints > 0 (it pools the tokens with the keypoints' attention)")
+        if self.axis_attention and not self.axis_aux:
+            raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
         if self.axis_aux and self.variant == "equivla" and self.grounding != "fused":
             raise ValueError("axis_aux on EquiVLA needs grounding='fused' (its invariant keypoint attention)")
 
@@ -193,7 +197,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
-    "axis_aux": ("bool", None),
+    "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)),
     "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
@@ -346,12 +350,16 @@ class Policy(nn.Module):
                                          **common)
         # axis_aux: K attention-pooled token features -> two rho_2 vectors; equivariant for
         # EquiVLA (pooled regular fields: invariant attention weights permute with the tokens)
-        self.axis_head = None
+        # (axis_attention > 0: its own attention channels over the same tokens instead)
+        self.axis_head = self.axis_keypoints = None
         if c.axis_aux:
+            Ka = c.axis_attention or K
+            if c.axis_attention:
+                self.axis_keypoints = SpatialKeypoints(Dc, Ka, n)
             if c.variant == "equivla":
-                self.axis_head = EquivariantLinear(Rep.regular(self.u, K * c.fields), Rep(AXIS_REP, self.u))
+                self.axis_head = EquivariantLinear(Rep.regular(self.u, Ka * c.fields), Rep(AXIS_REP, self.u))
             else:
-                self.axis_head = nn.Linear(K * Dc, Rep(AXIS_REP, self.u).dim)
+                self.axis_head = nn.Linear(Ka * Dc, Rep(AXIS_REP, self.u).dim)
         if c.context_pos:
             # position of each top-image context token (patch_position_features): equivariant
             # (rep POSITION_REP -> regular fields) for EquiVLA, a plain linear map otherwise.
@@ -448,6 +456,8 @@ class Policy(nn.Module):
                 w = self.ground_keypoints.weights(grounded)  # (B, N, K) invariant logits: permute with tau(g)
                 extra = torch.cat([extra, self.ground_keypoints.points(w)], dim=-1)
                 if self.axis_head is not None:  # K pooled regular fields (B, K * C * u) -> 2 x rho_2
+                    if self.axis_keypoints is not None:
+                        w = self.axis_keypoints.weights(grounded)
                     extra = torch.cat([extra, self.axis_head(torch.einsum("bnk,bnf->bkf", w, eq).flatten(1))], -1)
             if self.config.context_pos:
                 eq = eq + self.ctx_pos(self._pos_feats)[None]
@@ -459,6 +469,8 @@ class Policy(nn.Module):
             w = self.keypoint_head.weights(z[:, :N])  # (B, N, K)
             extra = self.keypoint_head.points(w)
             if self.axis_head is not None:
+                if self.axis_keypoints is not None:
+                    w = self.axis_keypoints.weights(z[:, :N])
                 extra = torch.cat([extra, self.axis_head(torch.einsum("bnk,bnf->bkf", w, z[:, :N]).flatten(1))], -1)
         if self.config.context_pos:
             z = torch.cat([z[:, :N] + self.ctx_pos(self._pos_feats)[None], z[:, N:]], dim=1)

@@ -58,18 +58,20 @@ def test_focus_axis_targets_are_rho2_and_only_for_long_objects():
 
 
 # ----------------------------------------------------------------------------- equivariance
-def test_axis_readout_c4_exact_end_to_end():
-    p = _policy(4, control="absolute", axis_aux=True)
+@pytest.mark.parametrize("attention", [0, 2])
+def test_axis_readout_c4_exact_end_to_end(attention):
+    p = _policy(4, control="absolute", axis_aux=True, axis_attention=attention)
     assert str(p.keypoint_rep).endswith(AXIS_REP)
+    assert (p.axis_keypoints is not None) == bool(attention)
     r = epsilon_eq(p, _obs())
     assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
 
 
-@pytest.mark.parametrize("u", [4, 8])
-def test_axis_vectors_turn_by_twice_the_quarter_turn_of_rendered_scenes(u):
+@pytest.mark.parametrize("u,attention", [(4, 0), (8, 0), (8, 2)])
+def test_axis_vectors_turn_by_twice_the_quarter_turn_of_rendered_scenes(u, attention):
     """Scenes rotated by the exact quarter turns g: the two predicted axes turn by R(2 g theta)
     (a half turn of the axis, i.e. they flip sign, for every quarter turn)."""
-    p, obs = _policy(u, control="absolute", axis_aux=True), _scenes()
+    p, obs = _policy(u, control="absolute", axis_aux=True, axis_attention=attention), _scenes()
     a0 = _axis(p, obs)
     assert a0.abs().max() > 1e-3                   # not trivially zero
     q = u // 4
@@ -85,11 +87,12 @@ def test_axis_readout_exact_on_every_quarter_turn_of_c8_scenes():
 
 
 # ----------------------------------------------------------------------------- training
-@pytest.mark.parametrize("variant", ["equivla", "equiactor", "baseline"])
-def test_axis_loss_trains_the_axis_head_and_ignores_undefined_rows(variant):
+@pytest.mark.parametrize("variant,attention", [("equivla", 0), ("equiactor", 0), ("baseline", 0), ("equivla", 2),
+                                               ("baseline", 2)])
+def test_axis_loss_trains_the_axis_head_and_ignores_undefined_rows(variant, attention):
     torch.manual_seed(0)
     p = build_policy(variant, 4, control="absolute", fields=4, depth=1, heads=2, horizon=4, n_action_steps=4,
-                     keypoints=2, backbone_kwargs=BK, axis_aux=True)
+                     keypoints=2, backbone_kwargs=BK, axis_aux=True, axis_attention=attention)
     p.fit_normalizer(torch.randn(200, 6) * 0.3, torch.randn(200, p.action_dim) * 0.1)
     obs = _obs(B=2)
     nan = float("nan")
@@ -122,6 +125,8 @@ def test_axis_aux_is_validated_and_off_by_default():
         PolicyConfig(axis_aux=True, keypoints=0, focus_aux=False, focus_relative=False)
     with pytest.raises(ValueError, match="grounding='fused'"):
         PolicyConfig(variant="equivla", grounding="none", axis_aux=True)
+    with pytest.raises(ValueError, match="axis_attention needs axis_aux"):
+        PolicyConfig(axis_attention=2)
 
 
 def test_axis_policy_saves_and_loads(tmp_path):
