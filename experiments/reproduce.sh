@@ -176,6 +176,9 @@ align_job() {
         --recovery-episodes 0 --eval-episodes 0 ${a:+--axis-aux} && failures $run
     done
   done
+  # seed 0 only: with the recovery demonstrations (collected with the bar's miss offset)
+  COMMON="" train runs/align-grounded-axis-rec-s0 --task align --backbone checkpoints/backbone-align.safetensors \
+    --seed 0 --axis-aux --recovery-episodes 50 --eval-episodes 0 && failures runs/align-grounded-axis-rec-s0
 }
 
 case "${QUEUE:-all}" in

@@ -244,7 +244,8 @@ def _table_grounded(d: Path) -> None:
 
 
 ALIGN_RUNS = (("grounded", "EquiVLA, grounded perception"),
-              ("grounded-axis", "EquiVLA, grounded perception + long-axis readout (`--axis-aux`)"))
+              ("grounded-axis", "EquiVLA, grounded perception + long-axis readout (`--axis-aux`)"),
+              ("grounded-axis-rec", "the same + 50 recovery demonstrations (`--axis-aux --recovery-episodes 50`)"))
 
 
 def failure_summary(d: Path, run: str):
@@ -270,8 +271,7 @@ def _table_align(d: Path) -> None:
           "last release: distance / axis error, median | axis loss at the end | training loop wall time |\n"
           "|---|---|---|---|---|---|---|---|---|---|---|")
     for k, name, s, m in rows:
-        if not m:
-            print(f"| {name} | {s} | - | - | - | - | - | - | - | - | - |")
+        if not m:  # not run (the recovery row has seed 0 only)
             continue
         o, n = m["outcomes"], m["episodes"]
         g, r = m["first_grasp_median"], m["last_release_median"]

@@ -22,10 +22,11 @@ objects -- ``torch.load(weights_only=False)`` / ``pickle.loads``), so a crafted 
 code on load: :func:`load_program` first reads the archive's payload configs and refuses one
 with any pickled payload (a program exported here has none), then loads it.
 
-Command line (outputs anywhere; the run directory is only read)::
+Command line (a leaf script, ``tools/export_policy.py``: it renders a simulator observation for
+the check, and ``models`` does not import ``sim``; outputs anywhere, the run is only read)::
 
-    python3 -m models.export --run runs/main-grounded-s0 --out /tmp/policy.pt2 [--batch 1] [--onnx /tmp/policy.onnx]
-    python3 -m models.export --check /tmp/policy.pt2 --run runs/main-grounded-s0 [--onnx /tmp/policy.onnx]
+    python3 -m tools.export_policy --run runs/main-grounded-s0 --out /tmp/policy.pt2 [--batch 1] [--onnx /tmp/policy.onnx]
+    python3 -m tools.export_policy --check /tmp/policy.pt2 --run runs/main-grounded-s0 [--onnx /tmp/policy.onnx]
 
 ``--check`` reloads the program, renders an observation of the run's task in the simulator,
 and prints (JSON) the max |exported - eager| of the action chunk and the median latency of
@@ -38,12 +39,10 @@ dynamic batch axis (the program's batch is fixed at export time: export one per 
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import io
 import json
 import os
-import sys
 import tempfile
 import time
 import zipfile
@@ -54,7 +53,7 @@ import torch
 from torch import nn
 
 __all__ = ["PolicyProgram", "export_policy", "program_inputs", "run_program", "save_program", "load_program",
-           "check_archive", "export_onnx", "main"]
+           "check_archive", "export_onnx", "compare"]
 
 INPUT_NAMES = ("top", "wrist", "state", "lang_ids", "lang_mask", "noise")
 
@@ -267,23 +266,6 @@ def median_ms(fn, repeats: int, warmup: int = 2) -> float:
     return 1e3 * float(np.median(ts))
 
 
-def rendered_observation(policy, batch: int, task: str, seed: int) -> dict:
-    """``batch`` simulator observations of ``task`` (scene seeds ``seed ..``) at the policy's image
-    size, plus seeded flow noise (the simulator is imported here only: the command's check)."""
-    import sim
-    obs = []
-    for i in range(batch):
-        env = sim.TabletopEnv(task, image_size=policy.backbone.image_size)
-        o, _ = env.reset(seed=seed + i)
-        obs.append(o)
-        env.close()
-    g = torch.Generator().manual_seed(seed)
-    return dict(top=np.stack([o["top"] for o in obs]), wrist=np.stack([o["wrist"] for o in obs]),
-                state=np.stack([o["state"] for o in obs]).astype(np.float32),
-                instruction=[o["instruction"] for o in obs],
-                noise=torch.randn(batch, *policy.chunk_shape, generator=g))
-
-
 def compare(policy, program, obs: dict, repeats: int = 20, onnx_path=None) -> dict:
     """Max |exported - eager| of the action chunk on ``obs`` and median latencies (ms) of eager,
     the frozen copy in eager mode, and the exported program (and ONNX Runtime)."""
@@ -310,69 +292,3 @@ def compare(policy, program, obs: dict, repeats: int = 20, onnx_path=None) -> di
         t_onnx = median_ms(lambda: run_onnx(sess, inputs), repeats)
         out.update(onnx_ms=round(t_onnx, 3), onnx_over_eager=round(t_onnx / t_eager, 3))
     return out
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python3 -m models.export", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", required=True, help="run (or policy) directory whose policy to export; only read")
-    ap.add_argument("--out", help="write the exported program here (.pt2)")
-    ap.add_argument("--check", help="reload this .pt2 and compare it against the eager policy of --run")
-    ap.add_argument("--onnx", help="with --out: also write an ONNX export here; with --check: also run this ONNX file")
-    ap.add_argument("--batch", type=int, default=1, help="batch size of the program (fixed at export time)")
-    ap.add_argument("--flow-steps", type=int, default=None, help="Euler steps (default: the policy's)")
-    ap.add_argument("--task", default=None, help="task of the rendered observation for --check (default: the run's)")
-    ap.add_argument("--seed", type=int, default=0, help="scene seed of the rendered observation and noise seed")
-    ap.add_argument("--repeats", type=int, default=20, help="timed calls per latency (median)")
-    a = ap.parse_args(argv)
-    if bool(a.out) == bool(a.check):
-        ap.error("give exactly one of --out (export) and --check (reload and compare)")
-    if a.batch < 1 or a.repeats < 1:
-        ap.error("--batch and --repeats must be >= 1")
-    from .training import policy_of_run
-    try:
-        policy = policy_of_run(a.run)
-    except (FileNotFoundError, ValueError) as e:
-        ap.error(str(e))
-    if a.out:
-        t = time.perf_counter()
-        program = export_policy(policy, batch=a.batch, flow_steps=a.flow_steps)
-        meta = {"batch": a.batch, "flow_steps": a.flow_steps or policy.config.flow_steps, "run": str(a.run),
-                "inputs": list(INPUT_NAMES)}
-        path = save_program(program, a.out, meta)
-        info = {"out": str(path), "bytes": path.stat().st_size, **meta, "export_s": round(time.perf_counter() - t, 2)}
-        if a.onnx:
-            t = time.perf_counter()
-            export_onnx(policy, a.onnx, batch=a.batch)
-            info.update(onnx=str(a.onnx), onnx_s=round(time.perf_counter() - t, 2))
-        print(json.dumps(info))
-        return 0
-    try:
-        program = load_program(a.check)
-    except (ValueError, OSError, RuntimeError) as e:
-        ap.error(f"cannot load {a.check}: {e}")
-    if a.flow_steps:
-        policy.config = dataclasses.replace(policy.config, flow_steps=a.flow_steps)
-    meta = program_meta(a.check)
-    if meta.get("flow_steps") and not a.flow_steps:  # eager must take the program's Euler steps
-        policy.config = dataclasses.replace(policy.config, flow_steps=int(meta["flow_steps"]))
-    batch = _program_batch(program)
-    run_cfg = (getattr(policy, "run_config", {}) or {}).get("run") or {}
-    run_cfg = run_cfg.get("config", run_cfg)  # train.py stores its settings under "config"
-    task = a.task or str(run_cfg.get("tasks") or run_cfg.get("task") or "place").split(",")[0]
-    obs = rendered_observation(policy, batch, task, a.seed)
-    info = {"program": a.check, "task": task, **compare(policy, program, obs, a.repeats, a.onnx)}
-    print(json.dumps(info))
-    return 0
-
-
-def _program_batch(program) -> int:
-    """The batch size an exported program was traced with (the first input's leading dim)."""
-    name = program.graph_signature.user_inputs[0]
-    for node in program.graph.nodes:
-        if node.op == "placeholder" and node.name == name:
-            return int(node.meta["val"].shape[0])
-    raise ValueError("the program has no top-image input")
-
-
-if __name__ == "__main__":
-    sys.exit(main())

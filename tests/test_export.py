@@ -202,7 +202,8 @@ def test_policy_frozen_copy_matches_eager(variant, u):
 
 
 def test_command_bad_arguments(tmp_path, capsys):
-    from models.export import main
+    from scripts import load_script
+    main = load_script("tools/export_policy.py").main
     for argv in (["--run", str(tmp_path)], ["--run", str(tmp_path), "--out", "a.pt2", "--check", "b.pt2"],
                  ["--run", str(tmp_path / "missing"), "--out", str(tmp_path / "a.pt2")]):
         with pytest.raises(SystemExit) as e:

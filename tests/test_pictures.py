@@ -12,7 +12,6 @@ import sim
 from sim.rollout import run_episodes, wilson
 from sim.video import BAND_PX, annotate, annotate_episode, outcome_text, write_video
 
-sys.path.insert(0, str(Path(__file__).parent))
 from scripts import load_script  # noqa: E402
 from test_rollout import ExpertPolicy  # noqa: E402
 

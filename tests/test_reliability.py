@@ -350,11 +350,10 @@ def test_a_copied_run_directory_evaluates_and_resumes_with_nothing_else(shared, 
     capsys.readouterr()
     ev.main(["success", "--run", str(moved), "--episodes", "1", "--workers", "1", "--json",
              "--video", str(tmp_path / "video")])
-    assert json.loads(capsys.readouterr().out)["results"][str(moved)]["episodes"] == 1
-    import sim
-    from PIL import Image
-    gif = tmp_path / "video" / "pick_place" / f"seed{sim.EVAL_SEED_BASE}.gif"
-    assert Image.open(gif).n_frames > 1
+    res = json.loads(capsys.readouterr().out)["results"][str(moved)]
+    assert res["episodes"] == 1
+    videos = [v for t in res["tasks"].values() for v in t.get("videos", [])]
+    assert videos and all(Path(v).is_file() and Path(v).stat().st_size > 0 for v in videos), res
     # resume with no backbone file, no cache and no data at hand: the checkpoint carries the
     # backbone; the demonstrations are recollected from their seeds
     fresh = {"data": str(tmp_path / "d"), "backbone": str(tmp_path / "no-backbone.safetensors"),
