@@ -199,6 +199,15 @@ def _merge_heads(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(-3, -2).flatten(-2)
 
 
+def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
+            attn_mask: Optional[torch.Tensor], dropout_p: float) -> torch.Tensor:
+    """Scaled dot-product attention of ``q`` ``(..., L, D)`` over ``k``, ``v`` ``(..., S, D)`` with
+    ``heads`` heads (split along D, merged back): ``(..., L, D)``."""
+    y = F.scaled_dot_product_attention(_split_heads(q, heads), _split_heads(k, heads), _split_heads(v, heads),
+                                       attn_mask=attn_mask, dropout_p=dropout_p)
+    return _merge_heads(y)
+
+
 class PlainMultiheadAttention(nn.Module):
     """Plain form of :class:`cyclic.RegularMultiheadAttention`: ``forward(x (..., L, dim),
     context=None (..., S, kv_dim), attn_mask=None)`` -> ``(..., L, dim)`` with dense ``q``, ``k``,
@@ -230,10 +239,7 @@ class PlainMultiheadAttention(nn.Module):
                 raise ValueError("PlainMultiheadAttention: context {} must have the leading dims of x {}"
                                  .format(context.shape, x.shape))
             q, k, v = self.q(x), self.k(context), self.v(context)
-        y = F.scaled_dot_product_attention(_split_heads(q, self.heads), _split_heads(k, self.heads),
-                                           _split_heads(v, self.heads), attn_mask=attn_mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        return self.out(_merge_heads(y))
+        return self.out(_attend(q, k, v, self.heads, attn_mask, self.dropout if self.training else 0.0))
 
 
 class PlainInvariantQKAttention(nn.Module):
@@ -253,10 +259,7 @@ class PlainInvariantQKAttention(nn.Module):
             raise ValueError("PlainInvariantQKAttention expected x (..., L, dim) and context (..., S, ctx_dim) with "
                              "the same leading dims, got {} and {}".format(x.shape, context.shape))
         q, k, v = self.q(x), self.k(context), self.v(context)
-        y = F.scaled_dot_product_attention(_split_heads(q, self.heads), _split_heads(k, self.heads),
-                                           _split_heads(v, self.heads), attn_mask=attn_mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        return self.out(_merge_heads(y))
+        return self.out(_attend(q, k, v, self.heads, attn_mask, self.dropout if self.training else 0.0))
 
 
 class PlainGroupPool(nn.Module):

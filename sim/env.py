@@ -106,6 +106,10 @@ N_SUBSTEPS = 25                 # 25 x 4 ms = 0.1 s per control step
 MAX_DXY = 0.04
 MAX_DZ = 0.04
 MAX_DYAW = 0.5
+# success criteria (TabletopEnv._success): metres between the moved object's centre and its
+# destination's, by the destination's kind; align also needs the long axes parallel to this
+SUCCESS_DISTANCE = {"pad": 0.03, "block": 0.02, "marker": 0.02}
+ALIGN_YAW_TOLERANCE = math.radians(10)
 INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " .,'-"
 INSTRUCTION_MAX_LEN = 120
 
@@ -587,15 +591,15 @@ class TabletopEnv(gym.Env):
         dest_kind = self.spec_task.kinds[t]  # the criterion depends on what the object goes onto
         if dest_kind == "pad":  # place, pick_place
             on = pos[m, 2] < 2 * S.PAD_HALF[1] + S.BLOCK_HALF + 0.01
-            return bool(dxy < 0.03 and on and released)
+            return bool(dxy < SUCCESS_DISTANCE[dest_kind] and on and released)
         if dest_kind == "block":  # stack
             on = abs(pos[m, 2] - pos[t, 2] - 2 * S.BLOCK_HALF) < 0.01
             base_down = pos[t, 2] < S.BLOCK_HALF + 0.01
-            return bool(dxy < 0.02 and on and base_down and released)
+            return bool(dxy < SUCCESS_DISTANCE[dest_kind] and on and base_down and released)
         # align: bar centred on the marker, long axes parallel (mod pi), resting on the table
         dyaw = abs(float(wrap_angle(2 * (yaw[m] - yaw[t])))) / 2
         on = pos[m, 2] < S.BAR_HALF[2] + 0.01
-        return bool(dxy < 0.02 and dyaw < math.radians(10) and on and released)
+        return bool(dxy < SUCCESS_DISTANCE[dest_kind] and dyaw < ALIGN_YAW_TOLERANCE and on and released)
 
     def focus_xy(self) -> np.ndarray:
         """(2, 2) float32: xy of the object to move and of its destination (rows rho_1)."""

@@ -242,13 +242,17 @@ def test_policy_exported_program_matches_and_survives_save_load(tmp_path):
     # the program is self-contained: it loads and runs with cyclic and models unimportable
     import subprocess
     import sys
-    torch.save(program_inputs(p, o), tmp_path / "inputs.pt")
+    from safetensors.torch import load_file, save_file  # tensors in and out, nothing unpickled
+    inputs = program_inputs(p, o)
+    save_file({f"x{i}": t.contiguous() for i, t in enumerate(inputs)}, str(tmp_path / "inputs.safetensors"))
     code = ("import sys; sys.modules['cyclic'] = sys.modules['models'] = None; import torch; "
-            f"ep = torch.export.load({str(path)!r}); x = torch.load({str(tmp_path / 'inputs.pt')!r}); "
-            f"torch.save(ep.module()(*x).detach(), {str(tmp_path / 'out.pt')!r})")
+            "from safetensors.torch import load_file, save_file; "
+            f"ep = torch.export.load({str(path)!r}); d = load_file({str(tmp_path / 'inputs.safetensors')!r}); "
+            f"x = [d[f'x{{i}}'] for i in range({len(inputs)})]; "
+            f"save_file({{'y': ep.module()(*x).detach().contiguous()}}, {str(tmp_path / 'out.safetensors')!r})")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert torch.equal(torch.load(tmp_path / "out.pt"), got)
+    assert torch.equal(load_file(str(tmp_path / "out.safetensors"))["y"], got)
     bad = tmp_path / "bad.pt2"  # an archive with an unrestricted pickle is refused before torch.export.load
     import zipfile
     with zipfile.ZipFile(path) as zin, zipfile.ZipFile(bad, "w") as zout:

@@ -30,12 +30,10 @@ import numpy as np
 
 import sim
 from sim import scene as S
-from sim.env import rot2, wrap_angle
+from sim.env import ALIGN_YAW_TOLERANCE, SUCCESS_DISTANCE, rot2, wrap_angle
 
 from .trace_episode import episode_chunks, policy_env
 
-TOLERANCE_CM = {"pad": 3.0, "block": 2.0, "marker": 2.0}  # sim.env.TabletopEnv._success
-ALIGN_TOLERANCE_DEG = 10.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,9 +102,9 @@ def measure_episode(policy, env, scene_seed: int, seed: int = 0) -> dict:
         outcome = "never_released"
     else:
         last = releases[-1]
-        if last["dist_cm"] > TOLERANCE_CM[dest_kind]:
+        if last["dist_cm"] > 100 * SUCCESS_DISTANCE[dest_kind]:
             outcome = "released_off"
-        elif dest_kind == "marker" and last["yaw_err_deg"] > ALIGN_TOLERANCE_DEG:
+        elif dest_kind == "marker" and last["yaw_err_deg"] > math.degrees(ALIGN_YAW_TOLERANCE):
             outcome = "released_misaligned"
         else:
             outcome = "released_other"
