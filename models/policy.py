@@ -65,7 +65,7 @@ from .normalize import Normalizer
 from .perceptor import (POSITION_REP, EquiPerceptor, GroundedTokenGate, RegularSpatialKeypoints, ResidualMLP,
                         SpatialKeypoints, frame_average, patch_position_features)
 
-__all__ = ["PolicyConfig", "Policy", "build_policy", "VARIANTS", "save_pretrained", "from_pretrained",
+__all__ = ["PolicyConfig", "Policy", "build_policy", "yaw_hints", "VARIANTS", "save_pretrained", "from_pretrained",
            "validate_config", "config_field"]
 
 VARIANTS = ("baseline", "equiactor", "equivla")
@@ -73,6 +73,7 @@ GROUNDINGS = ("none", "fused")  # EquiVLA perception: the paper's, or language-g
 
 
 AXIS_REP = "2xR2"  # axis_aux: (cos 2 yaw, sin 2 yaw) of the object to move and of its destination
+HINT_REP = "2xR1 + 4x0"  # axis_hint: grasp and place gripper yaws (cos, sin), then their turns' cos/sin
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
 
 
@@ -119,6 +120,10 @@ class PolicyConfig:
                                   "(needs keypoints; EquiVLA needs grounding=fused)")
     axis_attention: int = config_field(0, "with axis_aux: pool the tokens with this many attention channels of "
                                        "their own (invariant logits) instead of the keypoints' attention (0)")
+    axis_hint: bool = config_field(False, "with axis_aux: also feed the action head the two gripper yaws those axes "
+                                   "imply (grasp: the object's axis nearest the gripper's; place: the gripper turned "
+                                   "by the object-to-destination angle), as rho_1 vectors and invariant cos/sin "
+                                   "(Policy.yaw_hints)")
     grounding: str = config_field("", "EquiVLA's language grounding: none (the paper's perception) | fused (beyond "
                                   "the paper: the fusion sees the aligned frame-averaged tokens; a per-token language "
                                   "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
@@ -153,6 +158,8 @@ class PolicyConfig:
             raise ValueError("axis_aux needs keypoints > 0 (it pools the tokens with the keypoints' attention)")
         if self.axis_attention and not self.axis_aux:
             raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
+        if self.axis_hint and not self.axis_aux:
+            raise ValueError("axis_hint needs axis_aux (it is computed from the predicted axes)")
         if self.axis_aux and self.variant == "equivla" and self.grounding != "fused":
             raise ValueError("axis_aux on EquiVLA needs grounding='fused' (its invariant keypoint attention)")
 
@@ -197,7 +204,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
-    "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)),
+    "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
     "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
@@ -299,6 +306,49 @@ def _tensor(x, name, dtype=torch.float32):
     return x
 
 
+def _half_turn(z: torch.Tensor) -> torch.Tensor:
+    """``(..., 2)`` -> ``(..., 2)``: (cos, sin) of half the angle of ``z`` = (x, y), the angle taken
+    in (-pi, pi], so the half angle lies in (-pi/2, pi/2] (cos >= 0)."""
+    half = 0.5 * torch.atan2(z[..., 1], z[..., 0])
+    return torch.stack([torch.cos(half), torch.sin(half)], -1)
+
+
+def _cmul(a: torch.Tensor, b: torch.Tensor, conj_b: bool = False) -> torch.Tensor:
+    """Complex product of ``(..., 2)`` pairs (x + iy); ``conj_b``: times the conjugate of ``b``."""
+    bx, by = b[..., 0], (-b[..., 1] if conj_b else b[..., 1])
+    return torch.stack([a[..., 0] * bx - a[..., 1] * by, a[..., 0] * by + a[..., 1] * bx], -1)
+
+
+def yaw_hints(axes: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
+    """The gripper yaws two predicted long axes imply (``axis_hint``, beyond the paper).
+
+    ``axes`` ``(B, 4)``: the object's and the destination's axes as rho_2 vectors
+    ``a = (cos 2 phi, sin 2 phi)`` (``AXIS_REP``, any length); ``state_raw`` ``(B, >= 5)`` with the
+    gripper's ``c = (cos gamma, sin gamma)`` (rho_1) at ``[3:5]`` (``sim.STATE_REP``).  In complex
+    notation, with ``half(z)`` = e^{i arg(z) / 2}, arg in (-pi, pi]:
+
+    * grasp: ``d_g = half(a_obj conj(c)^2)`` (the turn to the member of {phi + k pi} nearest gamma,
+      as the experts choose it), target ``c d_g``;
+    * place: ``d_p = half(a_dest conj(a_obj))`` (the turn that lays the held object's axis on the
+      destination's), target ``c d_p``.
+
+    Returns ``(B, 8)`` = ``[c d_g, c d_p, d_g, d_p]`` (``HINT_REP`` = "2xR1 + 4x0"): rotating the
+    scene by theta multiplies ``a`` by e^{2 i theta} and ``c`` by e^{i theta}, so ``d_g``, ``d_p`` are
+    invariant and the targets rotate by theta -- exactly, for every theta (away from the
+    measure-zero cut arg = pi).  The hints are computed without gradient: the axes are trained
+    by their own loss."""
+    if axes.shape[-1] != 4 or state_raw.shape[-1] < 5:
+        raise ValueError(f"yaw_hints needs axes (B, 4) and state (B, >= 5), got {tuple(axes.shape)}, "
+                         f"{tuple(state_raw.shape)}")
+    with torch.no_grad():
+        a_obj, a_dest = axes[:, 0:2].detach(), axes[:, 2:4].detach()
+        c = state_raw[:, 3:5].detach()
+        c = c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        d_g = _half_turn(_cmul(a_obj, _cmul(c, c), conj_b=True))
+        d_p = _half_turn(_cmul(a_dest, a_obj, conj_b=True))
+        return torch.cat([_cmul(c, d_g), _cmul(c, d_p), d_g, d_p], -1)
+
+
 class Policy(nn.Module):
     """A VLA policy (one of :data:`VARIANTS`); build with :func:`build_policy`."""
 
@@ -328,7 +378,8 @@ class Policy(nn.Module):
         self.keypoint_rep = Rep(kp_rep, self.u) if K else None
         # what the action head's state token receives: the keypoints, and with focus_relative the
         # two predicted focus points relative to the gripper (2 more rho_1 vectors)
-        head_extra = (str(self.keypoint_rep) + (" + 2xR1" if c.focus_relative else "")) if K else None
+        head_extra = (str(self.keypoint_rep) + (" + 2xR1" if c.focus_relative else "")
+                      + (f" + {HINT_REP}" if c.axis_hint else "")) if K else None
         if c.variant == "equivla":
             self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None,
                                            aligned_context=c.grounding == "fused")
@@ -346,7 +397,7 @@ class Policy(nn.Module):
                                        context="invariant", ctx_dim=Dc, extra_rep=head_extra, **common)
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
-                                         ctx_dim=Dc, extra_dim=(self.keypoint_rep.dim + 4 * c.focus_relative) if K else 0,
+                                         ctx_dim=Dc, extra_dim=Rep(head_extra, self.u).dim if K else 0,
                                          **common)
         # axis_aux: K attention-pooled token features -> two rho_2 vectors; equivariant for
         # EquiVLA (pooled regular fields: invariant attention weights permute with the tokens)
@@ -502,18 +553,23 @@ class Policy(nn.Module):
         relative to the gripper, in ``FOCUS_SCALE`` m: two rho_1 vectors, so equivariant when
         the keypoints are).  ``state_raw`` ``(B, state_dim)`` in raw units (xy first).  With
         ``focus_oracle`` the true ``focus_xy`` ``(B, 2, 2)`` (metres, privileged: the env's
-        ``info["focus_xy"]``) replaces the prediction -- an upper-bound diagnostic only."""
-        if keypoints is None or not self.config.focus_relative:
+        ``info["focus_xy"]``) replaces the prediction -- an upper-bound diagnostic only.  With
+        ``axis_hint`` also :func:`yaw_hints` of the predicted axes (the last ``AXIS_REP`` entries of
+        the keypoints) and the gripper's yaw (``HINT_REP``)."""
+        if keypoints is None:
             return keypoints
-        B = keypoints.shape[0]
-        if self.config.focus_oracle:
-            if focus_xy is None:
-                raise ValueError("a focus_oracle policy needs the true 'focus_xy' (B, 2, 2) in its batch/observation")
-            pred = _tensor(focus_xy, "focus_xy").to(keypoints.device).reshape(B, 2, 2) / FOCUS_SCALE
-        else:
-            pred = self.focus_head(keypoints).reshape(B, 2, 2)
-        rel = pred - state_raw[:, None, :2] / FOCUS_SCALE
-        return torch.cat([keypoints, rel.reshape(B, 4)], dim=-1)
+        B, parts = keypoints.shape[0], [keypoints]
+        if self.config.focus_relative:
+            if self.config.focus_oracle:
+                if focus_xy is None:
+                    raise ValueError("a focus_oracle policy needs the true 'focus_xy' (B, 2, 2) in its batch/observation")
+                pred = _tensor(focus_xy, "focus_xy").to(keypoints.device).reshape(B, 2, 2) / FOCUS_SCALE
+            else:
+                pred = self.focus_head(keypoints).reshape(B, 2, 2)
+            parts.append((pred - state_raw[:, None, :2] / FOCUS_SCALE).reshape(B, 4))
+        if self.config.axis_hint:
+            parts.append(yaw_hints(keypoints[:, -4:], state_raw))
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else keypoints
 
     def _check_fitted(self):
         if _eager() and (not bool(self.action_norm.fitted) or not bool(self.state_norm.fitted)):

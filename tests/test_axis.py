@@ -138,3 +138,89 @@ def test_axis_policy_saves_and_loads(tmp_path):
     obs = _obs(B=2)
     noise = torch.randn(2, *p.chunk_shape)
     torch.testing.assert_close(q.predict_action_chunk(obs, noise=noise), p.predict_action_chunk(obs, noise=noise))
+
+
+# ----------------------------------------------------------------------------- yaw hints (axis_hint)
+def _hint_inputs(B, seed):
+    g = torch.Generator().manual_seed(seed)
+    phi, psi, gamma = (torch.rand(3, B, generator=g) * 2 - 1) * math.pi
+    r = 0.5 + torch.rand(2, B, generator=g)  # the predicted axes need not be unit vectors
+    axes = torch.stack([r[0] * torch.cos(2 * phi), r[0] * torch.sin(2 * phi),
+                        r[1] * torch.cos(2 * psi), r[1] * torch.sin(2 * psi)], -1)
+    state = torch.randn(B, 6, generator=g)
+    state[:, 3], state[:, 4] = torch.cos(gamma), torch.sin(gamma)
+    return axes, state, phi, psi, gamma
+
+
+def _wrap_half(x):
+    """x wrapped to (-pi/2, pi/2] (a turn modulo a half turn)."""
+    return x - math.pi * torch.round(x / math.pi)
+
+
+def test_yaw_hints_are_the_experts_turns():
+    """The grasp hint is the member of {phi + k pi} nearest the gripper's yaw (sim.experts'
+    choice), the place hint the gripper turned by the object-to-destination angle mod pi."""
+    from models.policy import yaw_hints
+    axes, state, phi, psi, gamma = _hint_inputs(64, 0)
+    h = yaw_hints(axes, state)
+    assert h.shape == (64, 8)
+    t_g = gamma + _wrap_half(phi - gamma)
+    t_p = gamma + _wrap_half(psi - phi)
+    torch.testing.assert_close(h[:, 0:2], torch.stack([torch.cos(t_g), torch.sin(t_g)], -1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(h[:, 2:4], torch.stack([torch.cos(t_p), torch.sin(t_p)], -1), atol=1e-5, rtol=0)
+    assert (h[:, 4] >= 0).all() and (h[:, 6] >= 0).all()          # turns of at most a quarter turn
+    with pytest.raises(ValueError, match="yaw_hints needs"):
+        yaw_hints(axes[:, :2], state)
+
+
+@pytest.mark.parametrize("u", [2, 3, 4, 5, 8])
+def test_yaw_hints_are_equivariant_for_every_group_element(u):
+    """Rotating the scene by g (axes by R(2 g theta), the gripper's yaw by R(g theta)): the two
+    targets turn by R(g theta) (rho_1), the turns' cos/sin are unchanged (invariant)."""
+    from models.policy import HINT_REP, yaw_hints
+    from cyclic import Rep
+    axes, state, *_ = _hint_inputs(32, u)
+    h0 = yaw_hints(axes, state)
+    rep = Rep(HINT_REP, u)
+    for g in range(u):
+        th = 2 * math.pi * g / u
+        ax = torch.cat([axes[:, 0:2] @ _rot(2 * th).T, axes[:, 2:4] @ _rot(2 * th).T], -1)
+        st = state.clone()
+        st[:, 3:5] = state[:, 3:5] @ _rot(th).T
+        torch.testing.assert_close(yaw_hints(ax, st), rep.act(g, h0), atol=2e-5, rtol=0)
+
+
+def test_axis_hint_c4_exact_end_to_end_and_validated(tmp_path):
+    from models.policy import from_pretrained, save_pretrained
+    p = _policy(4, control="absolute", axis_aux=True, axis_hint=True)
+    r = epsilon_eq(p, _obs())
+    assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
+    with pytest.raises(ValueError, match="axis_hint needs axis_aux"):
+        PolicyConfig(axis_hint=True)
+    save_pretrained(p, tmp_path / "pol")
+    q = from_pretrained(tmp_path / "pol")
+    obs = _obs(B=2)
+    noise = torch.randn(2, *p.chunk_shape)
+    torch.testing.assert_close(q.predict_action_chunk(obs, noise=noise), p.predict_action_chunk(obs, noise=noise))
+
+
+@pytest.mark.parametrize("variant", ["equivla", "equiactor", "baseline"])
+def test_axis_hint_trains_and_samples_for_every_variant(variant):
+    """The hints are extra head inputs: the loss and the sampler run, and the hints change the
+    actions (the head reads them); no gradient flows through them (the axes have their own loss)."""
+    torch.manual_seed(0)
+    p = build_policy(variant, 4, control="absolute", fields=4, depth=1, heads=2, horizon=4, n_action_steps=4,
+                     keypoints=2, backbone_kwargs=BK, axis_aux=True, axis_hint=True)
+    p.fit_normalizer(torch.randn(200, 6) * 0.3, torch.randn(200, p.action_dim) * 0.1)
+    obs = _obs(B=2)
+    batch = dict(obs, actions=torch.randn(2, 4, p.action_dim) * 0.1, focus_xy=torch.randn(2, 2, 2) * 0.1)
+    loss, _ = p(batch)
+    loss.backward()
+    from models.policy import yaw_hints
+    axes = torch.randn(2, 4, requires_grad=True)
+    assert not yaw_hints(axes, obs["state"]).requires_grad        # no gradient through the hints
+    noise = torch.randn(2, *p.chunk_shape)
+    a = p.predict_action_chunk(obs, noise=noise)
+    turned = dict(obs, state=obs["state"].clone())
+    turned["state"][:, 3:5] = turned["state"][:, 3:5].flip(-1)   # another gripper yaw: other hints
+    assert a.shape == (2, 4, p.action_dim) and not torch.allclose(p.predict_action_chunk(turned, noise=noise), a)
