@@ -4,6 +4,7 @@ over 500 lines by design: the whole recipe, nanoGPT-like, in reading order).
     python train.py                                   # embedded default: EquiVLA, C_8, task "place"
     python train.py --variant baseline --steps 2000 --out runs/baseline
     torchrun --nproc_per_node=2 train.py --steps 500  # DDP (gloo on CPU, nccl on CUDA)
+    python train.py --encoder my-vit --backbone checkpoints/backbone-my-vit.safetensors  # your own encoder
 
 Reading order: configuration (one validated dataclass; the command line is generated from
 it) -> distributed setup -> data (collected if missing, or a LeRobotDataset v3 converted once:
@@ -58,6 +59,9 @@ class Config:
                                      "observation.images.wrist, observation.state, action, observation.focus_xy "
                                      "(roles top, wrist, state, action, focus)")
     backbone: str = config_field("checkpoints/backbone-scenes.safetensors", "frozen backbone weights (pretrained there if missing)")
+    encoder: str = config_field("", "a local Hugging Face transformers vision model folder (save_pretrained; nothing "
+                                "is downloaded) as the frozen patch encoder instead of the in-project TinyViT; a "
+                                "missing --backbone is pretrained over its tokens (models/encoders.py)")
     pretrain_steps: int = config_field(1000, "backbone pretraining steps (when the backbone is missing)")
     pretrain_scenes: int = config_field(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
     cache_dir: str = config_field("cache", "frozen-backbone feature cache, keyed by weights + data")
@@ -122,6 +126,7 @@ TRAIN_RULES = {
     "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)),
     "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
+    "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
     "warmup": ("int", (0, None)), "seed": ("int", (0, 2**31 - 1)), "out": ("str", None), "resume": ("bool", None),
@@ -194,6 +199,8 @@ def check_paths(cfg: Config) -> None:
             safeio.read_safetensors_metadata(cfg.backbone)
         except safeio.IntegrityError as e:
             raise SystemExit(f"--backbone: {e}")
+    if cfg.encoder:
+        check_encoder(cfg)
     if cfg.lerobot:
         check_lerobot(cfg)
     try:
@@ -201,6 +208,37 @@ def check_paths(cfg: Config) -> None:
             raise SystemExit(f"--resume given but {Path(cfg.out) / 'checkpoint'} holds no checkpoint")
     except safeio.IntegrityError as e:
         raise SystemExit(f"checkpoint of {cfg.out} is unusable: {e}")
+
+
+def camera_size() -> int:
+    """Side of the simulator's camera images this script trains on (``sim.env.IMAGE_SIZE``)."""
+    from sim.env import IMAGE_SIZE
+    return int(IMAGE_SIZE)
+
+
+def check_encoder(cfg: Config) -> None:
+    """``--encoder DIR``: a transformers vision model that loads from DIR alone, takes square
+    images of the camera's size (of the backbone's with ``--lerobot``, checked there), and an
+    existing ``--backbone`` that was pretrained over it (same weight fingerprint)."""
+    import safeio
+    from models.encoders import HFVisionEncoder
+    try:
+        with torch.random.fork_rng():  # loading may draw from the seeded RNG: leave it untouched
+            enc = HFVisionEncoder(cfg.encoder)
+    except (ImportError, OSError, ValueError) as e:
+        raise SystemExit(f"--encoder {cfg.encoder}: {e}")
+    if not cfg.lerobot and enc.image_size != camera_size():
+        raise SystemExit(f"--encoder {cfg.encoder}: the model takes {enc.image_size}x{enc.image_size} images, the "
+                         f"simulator's camera gives {camera_size()}x{camera_size()} (save it with "
+                         f"image_size={camera_size()})")
+    if Path(cfg.backbone).is_file():
+        bcfg = json.loads(safeio.read_safetensors_metadata(cfg.backbone).get("config") or "{}")
+        vit = bcfg.get("vit") if isinstance(bcfg.get("vit"), dict) else {}
+        if vit.get("fingerprint") != enc.fingerprint:
+            built = f"the encoder in {vit['folder']}" if vit.get("folder") else f"a {bcfg.get('vit_class')}"
+            raise SystemExit(f"--backbone {cfg.backbone} was pretrained over {built}, not over --encoder "
+                             f"{cfg.encoder}: pass a new --backbone path (pretrained there over its tokens), e.g. "
+                             f"--backbone checkpoints/backbone-{enc.fingerprint[:12]}.safetensors")
 
 
 def check_lerobot(cfg: Config) -> None:
@@ -294,9 +332,11 @@ def ensure_backbone(cfg: Config):
     of the (ordinary, not recovery) demonstrations plus ``pretrain_scenes`` single-frame
     full-circle scenes per task with the gripper anywhere (``sim.collect.scene_frames``, seeds
     500000+), so that grounding finds the objects rather than the gripper (the demos' gripper
-    sits on the object in most frames)."""
+    sits on the object in most frames).  With ``--encoder`` the patch encoder is that frozen
+    model and only the fusion side is pretrained (:mod:`models.pretrain`)."""
     import sim
     from models.backbone import Backbone
+    from models.encoders import HFVisionEncoder
     from models.pretrain import pretrain_backbone
     from sim.collect import pretraining_frames
 
@@ -309,12 +349,13 @@ def ensure_backbone(cfg: Config):
                                        data_fraction=cfg.data_fraction)
         frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
         log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
-        bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log)
+        encoder = {"vit": HFVisionEncoder(cfg.encoder)} if cfg.encoder else {}  # frozen: only the fusion trains
+        bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log, **encoder)
         bb.save(path)
     if dist.is_initialized():
         dist.barrier()
-    try:
-        return Backbone.load(path).freeze()
+    try:  # with --encoder, the backbone's encoder is DIR's (its fingerprint checked), wherever it was built
+        return Backbone.load(path, vit=HFVisionEncoder(cfg.encoder) if cfg.encoder else None).freeze()
     except (OSError, ValueError) as e:
         raise SystemExit(f"cannot use the backbone {path}: {e}")
 

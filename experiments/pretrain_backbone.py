@@ -1,7 +1,7 @@
 """Pretrain the frozen backbone on simulator frames (the command line of :mod:`models.pretrain`).
 
     python3 -m experiments.pretrain_backbone --data DIR [DIR ...] --steps 1000 --batch 32 \\
-        --out checkpoints/backbone.safetensors [--scenes 3000] [--eval-data HELDOUT_DIR]
+        --out checkpoints/backbone.safetensors [--scenes 3000] [--eval-data HELDOUT_DIR] [--encoder DIR]
 
 A leaf: it joins the simulator's frames (:func:`sim.collect.pretraining_frames`) and the
 model's pretraining (:func:`models.pretrain.pretrain_backbone`); nothing imports it.
@@ -48,6 +48,9 @@ def main(argv=None) -> int:
     ap.add_argument("--ground-near", type=float, default=0.05,
                     help="metres: down-weight grounding points within this distance of the gripper (0 = off, "
                          "the behaviour before the option existed)")
+    ap.add_argument("--encoder", default=None,
+                    help="a local transformers vision model folder (save_pretrained) as the frozen patch encoder: "
+                         "only the fusion side is pretrained over its tokens (models/encoders.py)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.lr) and args.lr > 0):
         ap.error(f"--lr must be a finite number > 0, got {args.lr}")
@@ -62,6 +65,16 @@ def main(argv=None) -> int:
         ho = DemoDataset(args.eval_data) if args.eval_data else None
     except (DatasetError, ValueError) as e:
         ap.error(f"--data / --eval-data: {e}")
+    encoder = {}
+    if args.encoder:  # checked before the scenes are rendered
+        from models.encoders import HFVisionEncoder
+        try:
+            encoder["vit"] = HFVisionEncoder(args.encoder)
+        except (ImportError, OSError, ValueError) as e:
+            ap.error(f"--encoder {args.encoder}: {e}")
+        if encoder["vit"].image_size != ds.top.shape[1]:
+            ap.error(f"--encoder {args.encoder} takes {encoder['vit'].image_size}x{encoder['vit'].image_size} images, "
+                     f"the --data frames are {ds.top.shape[1]}x{ds.top.shape[2]}")
     t0 = time.time()
     frames = pretraining_frames(ds, args.scenes, seed=args.seed)
     print(f"pretraining on {len(frames['top'])} frames ({len(ds)} from {ds.num_episodes} episodes; "
@@ -74,7 +87,7 @@ def main(argv=None) -> int:
                   instruction=[ho.instructions[int(e)] for e in fe[first]])
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
                            ground_near=args.ground_near, ground_loss=args.ground_loss, eval_frames=ev,
-                           image_size=int(ds.top.shape[1]))
+                           image_size=int(ds.top.shape[1]), **encoder)
     bb.save(args.out)
     import safeio
     safeio.write_json(args.out + ".log.json", {"log": bb.pretrain_log})

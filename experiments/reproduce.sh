@@ -10,6 +10,7 @@
 #   QUEUE=tasks bash experiments/reproduce.sh  # only table 1b, the four-task policies (two queues;
 #                                              # tasks-a / tasks-b: one) and their focus diagnostic
 #   QUEUE=align bash experiments/reproduce.sh  # only table 1f: single-task `align` runs and their failure modes
+#   QUEUE=tasks-new bash experiments/reproduce.sh  # only table 1b's current-design rows (two queues)
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
 # `place` runs (tables 1-6): one block, one pad, relative control, 100 demos, 2000 steps, lr 6e-4,
@@ -122,6 +123,21 @@ all() { COMMON="" success runs/all-$1-s$2 --variant $1 --seed $2 --tasks all --s
 # two queues of about equal cost (an EquiVLA step costs about 1.5-2 of the others')
 tasks_a() { all equivla 0; all equivla 1; }
 tasks_b() { all baseline 0; all equiactor 0; all baseline 1; all equiactor 1; }
+# table 1b, the current design: absolute control, grounded perception with the long-axis readout
+# and its yaw hints, 50 recovery demonstrations per task (train.py's defaults otherwise), a
+# four-task backbone pretrained by train.py on the absolute demos (2000 steps) the first time
+NEW_RECIPE="--tasks all --steps 3000 --axis-aux --axis-hint --backbone checkpoints/backbone-all-absolute.safetensors \
+  --pretrain-steps 2000 --eval-episodes 0"
+tasks_new() {  # tasks_new SEED...: the new EquiVLA
+  local s
+  for s in "$@"; do COMMON="" success runs/all-grounded-axis-hint-s$s --seed $s $NEW_RECIPE; done
+}
+tasks_new_others() {  # tasks_new_others SEED...: the baseline and EquiActor with the same recipe
+  local s v
+  for s in "$@"; do
+    for v in baseline equiactor; do COMMON="" success runs/all-$v-axis-hint-s$s --variant $v --seed $s $NEW_RECIPE; done
+  done
+}
 tasks_analyses() {
   # the focus diagnostic under table 1b (seed 1): the focus head's error and its shift under a
   # swapped instruction, on each task's held-out demonstrations
@@ -179,6 +195,18 @@ align_job() {
   # seed 0 only: with the recovery demonstrations (collected with the bar's miss offset)
   COMMON="" train runs/align-grounded-axis-rec-s0 --task align --backbone checkpoints/backbone-align.safetensors \
     --seed 0 --axis-aux --recovery-episodes 50 --eval-episodes 0 && failures runs/align-grounded-axis-rec-s0
+  # both seeds: the axis readout, the yaw hints it implies (--axis-hint) and the recovery demonstrations
+  for s in 0 1; do
+    COMMON="" train runs/align-grounded-axis-hint-rec-s$s --task align --backbone checkpoints/backbone-align.safetensors \
+      --seed $s --axis-aux --axis-hint --recovery-episodes 50 --eval-episodes 0 && failures runs/align-grounded-axis-hint-rec-s$s
+  done
+  # open loop: the policy's, the axis's and the hint's aim before the grasp (training demonstrations 60-99)
+  local r
+  for r in align-grounded-axis-rec-s0 align-grounded-axis-hint-rec-s0 align-grounded-axis-hint-rec-s1; do
+    [ -s "$R/grasp-yaw-$r.json" ] || [ ! -d "runs/$r/policy" ] || { python3 -m experiments.diagnostics.grasp_yaw \
+      --run runs/$r --data data/align-absolute --episodes 60:100 > "$R/grasp-yaw-$r.json.tmp" \
+      && mv "$R/grasp-yaw-$r.json.tmp" "$R/grasp-yaw-$r.json"; }
+  done
 }
 
 case "${QUEUE:-all}" in
@@ -192,9 +220,11 @@ case "${QUEUE:-all}" in
   tasks) tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
   tasks-a) tasks_setup; tasks_a; tasks_analyses ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
+  tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
+    { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align) ;; *) place_analyses ;; esac
 echo "done: results in $R"

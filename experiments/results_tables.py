@@ -179,6 +179,14 @@ def _table_place(d: Path) -> None:
               f"{train_time(f'place-{v}-s0')}, {train_time(f'place-{v}-s1')} |")
 
 
+# four-task runs of the current design (absolute control, 50 recovery demonstrations per task,
+# the four-task absolute backbone): run name infix -> table row
+ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (absolute control, 50 recovery demos "
+                                        "per task, long-axis readout + yaw hints)"),
+                 ("equiactor-axis-hint", "baseline + EquiActor, current recipe"),
+                 ("grounded-axis-hint", "EquiVLA, grounded perception, current recipe"))
+
+
 def _table_all_tasks(d: Path, tasks: tuple) -> None:
     """Table 1b: the four-task policies per task, pooled and per seed; then their end-of-training
     losses and the focus table."""
@@ -189,7 +197,10 @@ def _table_all_tasks(d: Path, tasks: tuple) -> None:
     print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | all tasks, s0 | all tasks, s1 "
           "| training loop wall time (s0, s1) |")
     print("|---|" + "---|" * (len(tasks) + 4))
-    for v, name in VARIANTS:
+    # the paper-era rows (relative control, the paper's perception, no recovery demos), then the
+    # current design's rows where they were run
+    new = [(v, name) for v, name in ALL_TASK_RUNS if any(load(d, f"success-all-{v}-s{i}.json") for i in (0, 1))]
+    for v, name in list(VARIANTS) + new:
         runs = [f"all-{v}-s{i}" for i in (0, 1)]
         cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
         print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
@@ -245,7 +256,8 @@ def _table_grounded(d: Path) -> None:
 
 ALIGN_RUNS = (("grounded", "EquiVLA, grounded perception"),
               ("grounded-axis", "EquiVLA, grounded perception + long-axis readout (`--axis-aux`)"),
-              ("grounded-axis-rec", "the same + 50 recovery demonstrations (`--axis-aux --recovery-episodes 50`)"))
+              ("grounded-axis-rec", "the same + 50 recovery demonstrations (`--axis-aux --recovery-episodes 50`)"),
+              ("grounded-axis-hint-rec", "the same + the yaw hints of the axes (`--axis-aux --axis-hint --recovery-episodes 50`)"))
 
 
 def failure_summary(d: Path, run: str):

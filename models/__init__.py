@@ -9,6 +9,7 @@ Public API::
 from .actor import ACTION_REPS, STATE_REP, EquiActor
 from .backbone import Backbone, FusionTransformer, TinyViT, Tokenizer
 from .baseline import BaselineDiT
+from .encoders import HFVisionEncoder  # transformers is imported only when one is built
 from .equivariance import epsilon_eq
 from .normalize import Normalizer
 from .perceptor import EquiPerceptor, EquivariantAdapter, act_tokens, frame_average
@@ -24,5 +25,5 @@ def pretrain_backbone(*args, **kwargs):
 __all__ = ["ACTION_REPS", "STATE_REP", "EquiActor", "Backbone", "FusionTransformer", "TinyViT", "Tokenizer",
            "BaselineDiT", "epsilon_eq", "Normalizer", "EquiPerceptor", "EquivariantAdapter", "act_tokens",
            "frame_average", "VARIANTS", "Policy", "PolicyConfig", "build_policy", "from_pretrained", "save_pretrained",
-           "validate_config",
+           "validate_config", "HFVisionEncoder",
            "pretrain_backbone"]

@@ -16,27 +16,14 @@ It is pretrained in-project by :mod:`models.pretrain` and frozen for policy trai
 
 Plugging another patch encoder
 ------------------------------
-Any ``nn.Module`` mapping ``(B, 3, H, W)`` float images to ``(B, n*n, D)`` patch tokens works
-as ``Backbone(vit=...)`` provided it has the attributes ``.grid`` (n), ``.dim`` (D) and
-``.image_size`` (H == W), and token i sits at patch row ``i // n``, column ``i % n`` with row 0
-at the image top.  E.g. a HuggingFace ViT from a local folder (no network)::
-
-    class HFPatchEncoder(nn.Module):
-        def __init__(self, folder):
-            super().__init__()
-            from transformers import ViTModel          # optional dependency
-            self.m = ViTModel.from_pretrained(folder, local_files_only=True)
-            c = self.m.config
-            self.image_size, self.dim = c.image_size, c.hidden_size
-            self.grid = c.image_size // c.patch_size
-        def forward(self, x):                        # x (B, 3, H, W) in [0, 1]
-            return self.m(pixel_values=(x - 0.5) / 0.5).last_hidden_state[:, 1:]  # drop CLS
-
-    bb = Backbone(vit=HFPatchEncoder("/path/to/vit"), dim=None)   # fusion dim = vit.dim
-
-Frame averaging (:func:`models.perceptor.frame_average`) only needs this interface.
-``Backbone.save`` stores the full state dict; a custom encoder must be re-created by the
-caller and its weights loaded with ``load_state_dict``.
+``Backbone(vit=...)`` takes any patch encoder with the interface of :mod:`models.encoders`
+(images ``(B, 3, H, W)`` in [0, 1] -> ``(B, n*n, D)`` row-major patch tokens, attributes
+``.grid``, ``.dim``, ``.image_size``); frame averaging (:func:`models.perceptor.frame_average`)
+needs nothing more.  :class:`models.encoders.HFVisionEncoder` wraps a local Hugging Face
+``transformers`` vision model (tested in ``tests/test_encoders.py``); its kind, folder and
+weight fingerprint go into :meth:`Backbone.config`, so :meth:`Backbone.load` and a policy's
+``from_pretrained`` re-create it and refuse different weights.  Any other encoder is saved with
+the full state dict but must be re-created by the caller: ``Backbone.load(path, vit=...)``.
 """
 from __future__ import annotations
 
@@ -52,6 +39,17 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["TinyViT", "Tokenizer", "FusionTransformer", "Backbone", "VOCAB_WORDS", "Block"]
+
+
+def state_digest(state: dict, h=None) -> str:
+    """sha256 (hex) over a state dict's names, shapes, dtypes and bytes, in name order;
+    continues the hashlib object ``h`` when given (a fingerprint of weights)."""
+    h = hashlib.sha256() if h is None else h
+    for k, v in sorted(state.items()):
+        t = v.detach().cpu().contiguous()
+        h.update(f"{k}:{tuple(t.shape)}:{t.dtype};".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 class Block(nn.Module):
@@ -273,19 +271,15 @@ class Backbone(nn.Module):
 
     def fingerprint(self) -> str:
         """sha256 over parameter names, shapes, dtypes and bytes (a feature-cache key)."""
-        h = hashlib.sha256()
-        for k, v in sorted(self.state_dict().items()):
-            t = v.detach().cpu().contiguous()
-            h.update(f"{k}:{tuple(t.shape)}:{t.dtype};".encode())
-            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-        return h.hexdigest()
+        return state_digest(self.state_dict())
 
     def save(self, path) -> None:
         """Write ``path``: one safetensors file (weights, with the config in its metadata and a
         content digest, :func:`safeio.save_safetensors`), written atomically."""
         import safeio
         cfg = self.config()
-        if cfg["vit_class"] != "TinyViT":
+        from .encoders import ENCODER_CLASSES
+        if cfg["vit_class"] != "TinyViT" and cfg["vit_class"] not in ENCODER_CLASSES:
             cfg["note"] = "custom patch encoder: re-create it and pass Backbone(vit=...) before load_state_dict"
         safeio.save_safetensors(path, self.state_dict(), {"config": json.dumps(cfg)})
 
@@ -303,11 +297,25 @@ class Backbone(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: dict, vit: nn.Module | None = None, where: str = "config") -> "Backbone":
-        """An (untrained) backbone of the architecture :meth:`config` describes."""
+        """An (untrained) backbone of the architecture :meth:`config` describes.  A patch encoder
+        of :data:`models.encoders.ENCODER_CLASSES` is re-created from the folder the config
+        records, unless ``vit`` is given; either way its fingerprint must be the recorded one
+        (``ValueError`` otherwise)."""
+        want = cfg["vit"].get("fingerprint") if isinstance(cfg.get("vit"), dict) else None
         if vit is None:
-            if cfg.get("vit_class") != "TinyViT" or not cfg.get("vit"):
+            from .encoders import ENCODER_CLASSES, encoder_from_config
+            if cfg.get("vit_class") in ENCODER_CLASSES:
+                vit = encoder_from_config(cfg["vit_class"], cfg.get("vit"), where)
+            elif cfg.get("vit_class") != "TinyViT" or not cfg.get("vit"):
                 raise ValueError(f"{where} holds a custom patch encoder ({cfg.get('vit_class')}); pass vit=...")
-            vit = TinyViT(**cfg["vit"])
+            else:
+                vit = TinyViT(**cfg["vit"])
+        got = getattr(vit, "fingerprint", None)
+        if want is not None and got != want:
+            raise ValueError(f"{where}: the patch encoder's weights are not the ones it was built with: "
+                             f"{getattr(vit, 'folder', type(vit).__name__)} has fingerprint {str(got)[:16]}, the "
+                             f"config records {want[:16]} (restore those weights, or pretrain a new backbone over "
+                             f"these)")
         try:
             return cls(vit=vit, dim=cfg["dim"], fusion_depth=cfg["fusion_depth"], heads=cfg["heads"],
                        max_len=cfg["max_len"], wrist_grid=cfg["wrist_grid"])

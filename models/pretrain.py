@@ -16,6 +16,11 @@ Objectives (summed), on batches of (top, wrist, instruction, focus_xy) frames:
   (privileged object xy, from the sim) and its soft-argmax over the patch-centre grid with MSE
   (``"mse"``: the soft-argmax through a learned affine map, MSE only).
 
+A patch encoder with ``frozen = True`` (:class:`models.encoders.HFVisionEncoder`: local
+pretrained weights) is not trained: only the fusion side (word embedding, input projection,
+fusion transformer) and the heads are, with the grounding objective alone (masked-patch
+reconstruction would train only the encoder; ``rec`` is logged as 0).
+
 The frames should include scenes where the gripper is away from the objects
 (:func:`sim.collect.pretraining_frames` adds :func:`sim.collect.scene_frames` to the demonstrations): in
 demonstrations the gripper sits on the object to move in most frames, and a backbone trained
@@ -167,7 +172,7 @@ def _training_backbone(backbone: Backbone | None, frame_hw: tuple, backbone_kwar
 def _optimizer(bb: Backbone, heads: PretrainHeads, lr: float, steps: int):
     """``(params, opt, sched)``: the backbone's and the heads' parameters, AdamW (weight decay
     0.05) on them and its schedule: 50 linear warm-up steps times a cosine decay over ``steps``."""
-    params = list(bb.parameters()) + list(heads.parameters())
+    params = [p for p in bb.parameters() if p.requires_grad] + list(heads.parameters())  # not a frozen encoder's
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.05)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1))))
@@ -204,13 +209,17 @@ def _forward(bb: Backbone, heads: PretrainHeads, x, w, instr: list, r: int, pm, 
     """Both objectives' outputs on one batch of ``B`` frames.
 
     The ViT sees ``[x[:r], w[:r]]`` with the patches of ``pm`` (2r, N) masked, then the clean
-    ``x`` and ``w`` (B, 3, H, W).  Returns ``rec`` (2r, N, 3*p*p) reconstructed patch pixels and
-    the grounding head's ``pred`` (B, 2, 2) and ``logits`` (B, N, 2) on the fused top tokens."""
+    ``x`` and ``w`` (B, 3, H, W).  Returns ``rec`` (2r, N, 3*p*p) reconstructed patch pixels
+    (``None`` for ``r = 0``: a frozen encoder, clean images only) and the grounding head's
+    ``pred`` (B, 2, 2) and ``logits`` (B, N, 2) on the fused top tokens."""
     batch, n = x.shape[0], bb.grid
-    imgs = torch.cat([x[:r], w[:r], x, w])
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        tok = bb.vit(imgs, patch_mask=torch.cat([pm, torch.zeros(2 * batch, n * n, dtype=torch.bool)]))
-        rec = heads.recon(tok[:2 * r]).float()
+        if r:
+            tok = bb.vit(torch.cat([x[:r], w[:r], x, w]),
+                         patch_mask=torch.cat([pm, torch.zeros(2 * batch, n * n, dtype=torch.bool)]))
+            rec = heads.recon(tok[:2 * r]).float()
+        else:
+            tok, rec = bb.vit(torch.cat([x, w])), None
         clean_top, clean_w = tok[2 * r:2 * r + batch], tok[2 * r + batch:]
         wt = F.adaptive_avg_pool2d(clean_w.transpose(1, 2).reshape(batch, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
         ids, lm = bb.encode_text(instr)
@@ -254,8 +263,9 @@ def _batch_losses(bb: Backbone, heads: PretrainHeads, data: _Frames, batch: int,
     n, p = bb.grid, bb.image_size // bb.grid
     idx, x, w, fxy, r, pm = _sample_batch(data.top, data.wrist, data.focus, batch, group_order, n, mask_ratio, g)
     fxy = fxy / scale
+    r = 0 if getattr(bb.vit, "frozen", False) else r  # a frozen encoder: no reconstruction
     rec, pred, logits = _forward(bb, heads, x, w, [data.instr[i] for i in idx.tolist()], r, pm, bf16, not heatmap)
-    rec_loss = ((rec - _patchify(torch.cat([x[:r], w[:r]]), p)) ** 2).mean(-1)[pm].mean()
+    rec_loss = ((rec - _patchify(torch.cat([x[:r], w[:r]]), p)) ** 2).mean(-1)[pm].mean() if r else x.new_zeros(())
     wts = _point_weights(data.focus[idx], None if data.grip is None else data.grip[idx], ground_near)
     g_loss, g_total = _grounding_losses(pred, logits, fxy, heads.centers, n, wts, heatmap)
     return rec_loss, g_loss, g_total
@@ -333,7 +343,8 @@ def pretrain_backbone(frames: dict, steps: int = 1000, seed: int = 0, batch: int
         mask_ratio: fraction of masked patches for reconstruction.
         bf16: bfloat16 autocast on CPU (measured slower than fp32 for this small model here).
         group_order: rotation augmentation of the top frames over C_u (default C_8).
-        backbone: start from this backbone (default: ``Backbone(**backbone_kwargs)``).
+        backbone: start from this backbone (default: ``Backbone(**backbone_kwargs)``; e.g.
+            ``vit=HFVisionEncoder(folder)`` there: a frozen encoder, module docstring).
         ground_near: metres; when ``frames`` has ``state`` (gripper xy first), each grounding
             point is weighted by ``min(1, |point - gripper xy| / ground_near)`` (0 = unweighted).
             In demonstrations the gripper sits on the block in most frames, so an unweighted

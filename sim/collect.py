@@ -25,6 +25,8 @@ import time
 
 _ENV = None
 _INIT_ERROR = None
+from .scene import IMAGE_SIZE  # noqa: E402  (light: no MuJoCo)
+
 MAX_IMAGE_SIZE = 480   # MuJoCo's default offscreen framebuffer height (the scene does not enlarge it)
 MIN_IMAGE_SIZE = 8
 MAX_WORKERS = 256
@@ -88,7 +90,7 @@ def check_env_kwargs(env_kwargs) -> dict:
     return out
 
 
-def check_collect_args(task, episodes, control="relative", image_size=64, workers=None,
+def check_collect_args(task, episodes, control="relative", image_size=IMAGE_SIZE, workers=None,
                        seed_start=0, episodes_per_shard=25, env_kwargs=None):
     """Check every argument of :func:`collect`; returns ``(task spec, env_kwargs as recorded)``.
     Raises ``ValueError`` naming the argument (and its command-line flag), the value and what
@@ -228,7 +230,7 @@ def _collect_summary(idx: dict, task: str, new_episodes: int, steps: int, dt: fl
             "leftover_files": leftovers}
 
 
-def collect(task, episodes, out, control="relative", image_size=64, workers=None,
+def collect(task, episodes, out, control="relative", image_size=IMAGE_SIZE, workers=None,
             seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None, recovery=False) -> dict:
     """Collect demos into ``out``; returns the summary dict (see module docstring).
 
@@ -303,7 +305,7 @@ def _render_scenes(env, seeds, rng, h_lo: float, h_hi: float, bar) -> dict:
     return out
 
 
-def scene_frames(task, n, seed_start=500_000, image_size=64, env_kwargs=None, heights=(0.06, 0.20),
+def scene_frames(task, n, seed_start=500_000, image_size=IMAGE_SIZE, env_kwargs=None, heights=(0.06, 0.20),
                  seed=0, progress: bool = True) -> dict:
     """Single-frame scenes for backbone pretraining: reset ``n`` scenes and render them with the
     gripper at a random point of the workspace disk and a random height in ``heights``.
@@ -395,7 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dataset directory: new, empty or a dataset of this tool to resume (required)")
     p.add_argument("--control", default="relative", choices=["relative", "absolute"],
                    help="action parameterisation executed by the expert (default: %(default)s)")
-    p.add_argument("--image-size", type=int, default=64,
+    p.add_argument("--image-size", type=int, default=IMAGE_SIZE,
                    help=f"side of the square top and wrist images in pixels, {MIN_IMAGE_SIZE}.."
                         f"{MAX_IMAGE_SIZE} (default: %(default)s)")
     p.add_argument("--workers", type=int, default=None,

@@ -59,6 +59,7 @@ from . import scene as S
 STATE_REP = "1xR1 + 1x0 + 1xR1 + 1x0"
 ACTION_REPS = {"relative": "1xR1 + 3x0", "absolute": "1xR1 + 1x0 + 1xR1 + 1x0"}
 EVAL_SEED_BASE = 1_000_000
+IMAGE_SIZE = S.IMAGE_SIZE
 # first scene seed of recovery demonstrations (sim.experts.run_episode(recovery=True)); the other
 # seed ranges: demonstrations 0+, backbone pretraining scenes 500,000+, held-out demonstrations
 # 900,000+, evaluation 1,000,000+
@@ -257,7 +258,7 @@ class TabletopEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
-    def __init__(self, task="pick_place", control="relative", image_size=64, render_mode=None,
+    def __init__(self, task="pick_place", control="relative", image_size=IMAGE_SIZE, render_mode=None,
                  max_steps=None, sector=None, yaw_range=None, rotation=0.0, start_radius=None,
                  width=None, height=None, camera="top"):
         if control not in ACTION_REPS:

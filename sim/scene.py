@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import math
 
+IMAGE_SIZE = 64  # side of the square top and wrist camera images (pixels) unless told otherwise
+
 TABLE_RADIUS = 0.36
 TOP_CAM_HEIGHT = 0.70
 TOP_HALF_WIDTH = 0.22          # image half-width at z = 0

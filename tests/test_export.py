@@ -252,7 +252,8 @@ def test_policy_exported_program_matches_and_survives_save_load(tmp_path):
             f"save_file({{'y': ep.module()(*x).detach().contiguous()}}, {str(tmp_path / 'out.safetensors')!r})")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert torch.equal(load_file(str(tmp_path / "out.safetensors"))["y"], got)
+    # another process may split reductions over another number of threads: equal to round-off
+    torch.testing.assert_close(load_file(str(tmp_path / "out.safetensors"))["y"], got, rtol=0, atol=1e-5)
     bad = tmp_path / "bad.pt2"  # an archive with an unrestricted pickle is refused before torch.export.load
     import zipfile
     with zipfile.ZipFile(path) as zin, zipfile.ZipFile(bad, "w") as zout:
