@@ -40,6 +40,24 @@ argmin has to pick one, and the two schemes pick differently:
   rows on K are the exact permutations and, for u | 4 or u odd, the table equals the
   paper's bit for bit.  Only K-orbits are needed: no token but the centre of an odd grid is
   fixed by a quarter turn (and the centre has no tie), so the carried choice is well defined.
+* ``"bilinear"``: not a permutation but a linear resampling (issue 21).  tau~(h) becomes the
+  ``(N, N)`` matrix T(h) with ``T(h)[i, j] = L(p_j - clamp(R_h p_i))``, the bilinear "tent"
+  kernel ``L(dx, dy) = max(0, 1 - |dx|) max(0, 1 - |dy|)``: output token i is the bilinear
+  interpolation of the (at most) 4 patch centres around the rotated centre.  ``clamp`` clips
+  each coordinate to the grid's hull ``[-(n-1)/2, (n-1)/2]`` (border padding; within one
+  spacing of the hull the same as renormalising the weights over the neighbours inside it):
+  a rotated corner token outside the hull takes the nearest border interpolation, as the
+  nearest-neighbour schemes take the nearest border token.  Every row is a convex
+  combination (rows sum to 1, constants are kept) with its weights' centroid at
+  clamp(R_h p_i), so it reproduces linear
+  token fields exactly and smooth ones to O(spacing^2) (nearest neighbour: O(spacing)).  L and
+  clamp are invariant under the quarter turns, so mathematically ``T(h + k) = P(k) T(h) =
+  T(h) P(k)`` for k in K (P(k) the exact permutation matrix); in floating point this is made
+  exact by the consistent scheme's construction: rows are computed at the lowest-index token
+  of every K-orbit for the coset representatives h0 in [0, s) and carried by the exact
+  permutations, and on K every row is the exact permutation (weight 1.0).  Applied as a
+  4-neighbour gather and weighted sum (the permutation schemes keep their index gather);
+  :func:`token_resampling` gives the matrices of every scheme.
 
 Numerical convention that reproduces Table tab:defect_values exactly: R_h p is computed
 elementwise in float64 as ``(c*x - s*y, s*x + c*y)`` with ``c, s = cos, sin(2*pi*h/u)``
@@ -79,13 +97,18 @@ from .group import check_element, check_order
 __all__ = [
     "check_grid", "grid_from_tokens", "patch_centers", "token_reassignment", "displacement",
     "max_displacement", "DefectReport", "representation_defect", "rotate_tokens", "align_tokens",
-    "align_all_tokens", "SCHEMES", "DEFAULT_SCHEME", "check_scheme", "exact_subgroup",
+    "align_all_tokens", "SCHEMES", "PERMUTATION_SCHEMES", "DEFAULT_SCHEME", "check_scheme", "exact_subgroup",
+    "token_resampling", "DEFECT_TOL",
 ]
 
-#: tie-breaking schemes of the token reassignment (module docstring, "Schemes")
-SCHEMES = ("consistent", "paper")
+#: the schemes whose tau~ is a nearest-neighbour index table (module docstring, "Schemes")
+PERMUTATION_SCHEMES = ("consistent", "paper")
+#: every token reassignment scheme: the tie-breakings and the bilinear resampling (module docstring, "Schemes")
+SCHEMES = PERMUTATION_SCHEMES + ("bilinear",)
 #: the scheme every function here uses unless told otherwise
 DEFAULT_SCHEME = "consistent"
+#: a row of a resampling defect D(g, h) counts as non-zero above this (absolute, float64 weights)
+DEFECT_TOL = 1e-12
 
 
 # ----------------------------------------------------------------------------- validation
@@ -187,14 +210,14 @@ def _centers_impl(n: int) -> torch.Tensor:
 
 
 def check_scheme(scheme) -> str:
-    """Validate a tie-breaking scheme name (one of :data:`SCHEMES`); returns it.
+    """Validate a reassignment scheme name (one of :data:`SCHEMES`); returns it.
 
     >>> check_scheme("paper")
     'paper'
     >>> check_scheme("index")
     Traceback (most recent call last):
     ...
-    ValueError: reassignment scheme must be one of ('consistent', 'paper'), got 'index'
+    ValueError: reassignment scheme must be one of ('consistent', 'paper', 'bilinear'), got 'index'
     """
     if not isinstance(scheme, str) or scheme not in SCHEMES:
         raise ValueError(f"reassignment scheme must be one of {SCHEMES}, got {scheme!r}")
@@ -287,6 +310,117 @@ def _tables_impl(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
     return tau, delta
 
 
+def _check_permutation_scheme(scheme, what: str) -> str:
+    """:func:`check_scheme`, and refuse the bilinear scheme where an index table is needed."""
+    if check_scheme(scheme) not in PERMUTATION_SCHEMES:
+        raise ValueError(f"{what} is an index table of the nearest-neighbour schemes {PERMUTATION_SCHEMES}; "
+                         f"scheme {scheme!r} is a resampling (each token a weighted mean of 4): use "
+                         f"token_resampling(n, u, {scheme!r}) for its (u, N, N) matrices")
+    return scheme
+
+
+@functools.lru_cache(maxsize=64)
+def _bilinear(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Cached sparse T(h) of the bilinear scheme on the CPU: ``idx`` ``(u, N, 4)`` int64 and
+    ``w`` ``(u, N, 4)`` float64 with ``T(h)[i, idx[h, i, k]] += w[h, i, k]``, and the displacement
+    ``delta`` ``(u, N)`` float64 of the weights' centroid.  Internal: never mutate."""
+    with torch.inference_mode(False), torch.device("cpu"):  # see _centers
+        return _bilinear_impl(n, u)
+
+
+def _bilinear_rows(n: int, u: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows of T(h) from the geometry: the 4 grid neighbours of clamp(R_h p_i) and their bilinear
+    weights, ``(N, 4)`` int64 and float64; a row with a weight of exactly 1 is made one-hot
+    ``([j, j, j, j], [1, 0, 0, 0])`` (the exact grid points: every row on the quarter turns, the
+    centre of an odd grid), so that a quarter turn maps it onto itself index for index."""
+    p = _centers(n)
+    x, y = p[:, 0], p[:, 1]
+    cs, sn = _cos_sin(h, u)
+    c = (n - 1) / 2.0
+    col = (cs * x - sn * y + c).clamp(0.0, n - 1.0)      # continuous column / row of R_h p_i,
+    row = (c - (sn * x + cs * y)).clamp(0.0, n - 1.0)    # clamped to the grid's hull
+    c0 = col.floor().clamp(0, max(n - 2, 0))
+    r0 = row.floor().clamp(0, max(n - 2, 0))
+    fx, fy = col - c0, row - r0                          # in [0, 1]
+    c0, r0 = c0.long(), r0.long()
+    c1, r1 = (c0 + 1).clamp(max=n - 1), (r0 + 1).clamp(max=n - 1)
+    idx = torch.stack([r0 * n + c0, r0 * n + c1, r1 * n + c0, r1 * n + c1], dim=1)
+    w = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], dim=1)
+    one = (w == 1.0).any(dim=1)
+    if bool(one.any()):
+        j = idx[one].gather(1, w[one].argmax(dim=1, keepdim=True))
+        idx[one] = j.expand(-1, 4)
+        w[one] = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    return idx, w
+
+
+def _bilinear_impl(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The "bilinear" scheme (module docstring): rows of T(h0) computed at the lowest-index token
+    of every orbit of K = C_u cap C_4 and carried by the exact permutations,
+    ``T(h0)[tau(k) i, tau(k) j] = T(h0)[i, j]``, then ``T(h0 + j s) = P(j s) T(h0)``."""
+    tau_c, _ = _tables(n, u, "consistent")               # rows j*s: the exact permutations tau(j*s)
+    c, s = exact_subgroup(u)
+    N = n * n
+    P = tau_c[torch.arange(c) * s]                      # (c, N): P[j, i] = tau(j*s)(i)
+    rep = P.min(dim=0).values                           # lowest index of the orbit of i
+    back = (-P.argmin(dim=0)) % c                       # tau(back(i)*s)(rep(i)) = i
+    idx = torch.empty(u, N, 4, dtype=torch.long)
+    w = torch.empty(u, N, 4, dtype=torch.float64)
+    for h0 in range(s):
+        gi, gw = _bilinear_rows(n, u, h0)
+        i0 = P[back[:, None], gi[rep]]                   # row i = tau(back*s) applied to row rep(i)
+        w0 = gw[rep]
+        for j in range(c):
+            idx[h0 + j * s], w[h0 + j * s] = i0[P[j]], w0[P[j]]   # T(h0 + j*s) = P(j*s) T(h0)
+    # checked once per cached table: every row commutes with the exact quarter turns index for
+    # index (T(h)[tau(k) i, tau(k) j] = T(h)[i, j]) and the quarter turns are the permutations
+    for j in range(c):
+        if not (torch.equal(idx[:, P[j]], P[j][idx]) and torch.equal(w[:, P[j]], w)) or \
+                not torch.equal(idx[j * s, :, 0], P[j]) or not bool((w[j * s, :, 0] == 1.0).all()):
+            raise RuntimeError(f"internal error: bilinear resampling for n={n}, u={u} does not commute "
+                               f"with the exact rotation {j * s}")
+    # delta_h(i) = || sum_k w[h, i, k] p_{idx[h, i, k]} - R_h p_i || (the centroid's displacement)
+    p = _centers(n)
+    x, y = p[:, 0], p[:, 1]
+    delta = torch.empty(u, N, dtype=torch.float64)
+    for h in range(u):
+        cs, sn = _cos_sin(h, u)
+        cen = (w[h, :, :, None] * p[idx[h]]).sum(dim=1)  # (N, 2)
+        dx, dy = cen[:, 0] - (cs * x - sn * y), cen[:, 1] - (sn * x + cs * y)
+        delta[h] = torch.sqrt(dx * dx + dy * dy)
+    return idx, w, delta
+
+
+def token_resampling(n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
+    """tau~ as linear operators: ``T`` of shape ``(u, N, N)`` float64 with ``align(x_rot) =
+    T[h] @ x_rot`` on tokens ``(N, D)`` (the re-indexing of Eq. fa_equi).
+
+    For the nearest-neighbour schemes ``T[h, i, tau~(h)(i)] = 1`` (one-hot rows, the matrix of
+    :func:`token_reassignment`; tau~(g) o tau~(h) has the matrix ``T[h] @ T[g]``); for
+    ``"bilinear"`` row i holds the bilinear weights of the 4 patch centres around
+    clamp(R_h p_i) (module docstring, "Schemes").  Every row sums to 1.  Dense: N*N*u entries
+    (8 MiB for n = 16, u = 8); the apply functions use the index / 4-neighbour form instead.
+
+    >>> T = token_resampling(2, 8, "bilinear")
+    >>> T[1]                     # 45 deg: each rotated centre, clamped, halfway between two
+    tensor([[0.5000, 0.0000, 0.5000, 0.0000],
+            [0.5000, 0.5000, 0.0000, 0.0000],
+            [0.0000, 0.0000, 0.5000, 0.5000],
+            [0.0000, 0.5000, 0.0000, 0.5000]], dtype=torch.float64)
+    >>> torch.equal(T[2], token_resampling(2, 4)[1])     # 90 deg: the exact permutation
+    True
+    """
+    n, u, scheme = check_grid(n), check_order(u), check_scheme(scheme)
+    N = n * n
+    T = torch.zeros(u, N, N, dtype=torch.float64)
+    if scheme in PERMUTATION_SCHEMES:
+        T.scatter_(2, _tables(n, u, scheme)[0][:, :, None], 1.0)
+    else:
+        idx, w, _ = _bilinear(n, u)
+        T.scatter_add_(2, idx, w)
+    return T
+
+
 def token_reassignment(n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Nearest-neighbour token reassignment tau~, shape ``(u, N)`` int64.
 
@@ -297,26 +431,34 @@ def token_reassignment(n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     need not be permutations.  ``scheme`` breaks ties (module docstring): with
     ``"consistent"`` (default) ``tau[(h+k) % u] == tau[h][tau[k]] == tau[k][tau[h]]`` for
     every h and every k in the exact subgroup (multiples of 90 degrees); ``"paper"`` is the
-    paper's independent argmin.  Cached per (n, u, scheme); a fresh copy is returned.
+    paper's independent argmin; ``"bilinear"`` is not an index table (``ValueError``: see
+    :func:`token_resampling`).  Cached per (n, u, scheme); a fresh copy is returned.
 
     >>> token_reassignment(3, 4)[1].reshape(3, 3)   # where each token goes under +90 deg
     tensor([[6, 3, 0],
             [7, 4, 1],
             [8, 5, 2]])
     """
-    return _tables(check_grid(n), check_order(u), check_scheme(scheme))[0].clone()
+    return _tables(check_grid(n), check_order(u), _check_permutation_scheme(scheme, "token_reassignment"))[0].clone()
+
+
+def _delta(n, u, scheme) -> torch.Tensor:
+    n, u, scheme = check_grid(n), check_order(u), check_scheme(scheme)
+    return _tables(n, u, scheme)[1] if scheme in PERMUTATION_SCHEMES else _bilinear(n, u)[2]
 
 
 def displacement(n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Spatial displacement delta, shape ``(u, N)`` float64 (Def. displacement).
 
     ``delta[h, i] = || p_{tau~(h)(i)} - R_h p_i ||_2``; zero for u | 4 (Prop. exact_cases (a)).
-    Both schemes give the same values up to float round-off (a tie is a tie).
+    Both tie-breakings give the same values up to float round-off (a tie is a tie).  For
+    ``"bilinear"`` the same with the centroid ``sum_j T[h, i, j] p_j`` of row i in place of
+    p_{tau~(h)(i)}: zero up to round-off inside the grid's hull, the clamp's distance outside.
 
     >>> float(displacement(4, 4).max())
     0.0
     """
-    return _tables(check_grid(n), check_order(u), check_scheme(scheme))[1].clone()
+    return _delta(n, u, scheme).clone()
 
 
 def max_displacement(n, u, scheme: str = DEFAULT_SCHEME) -> float:
@@ -325,7 +467,7 @@ def max_displacement(n, u, scheme: str = DEFAULT_SCHEME) -> float:
     >>> round(max_displacement(16, 8), 2)
     3.15
     """
-    return float(_tables(check_grid(n), check_order(u), check_scheme(scheme))[1].max())
+    return float(_delta(n, u, scheme).max())
 
 
 # ----------------------------------------------------------------------------- defect
@@ -334,16 +476,25 @@ class DefectReport:
     """Representation defect of tau~ on an n x n grid for C_u (Def. defect,
     Prop. exact_cases (d), Table tab:defect_values).
 
+    With T(h) the ``(N, N)`` matrices of :func:`token_resampling` the defect of a pair is the
+    matrix ``D(g, h) = T(h) T(g) - T(g + h)`` (T(h) T(g) is the matrix of tau~(g) o tau~(h)):
+    for a permutation scheme its non-zero rows are the tokens where the composition differs
+    and ``||D||_F = sqrt(2 m)`` (Prop. exact_cases (d)); for ``"bilinear"`` the same
+    definitions apply to the resampling matrices, with a row counted when an entry exceeds
+    :data:`DEFECT_TOL` in absolute value.
+
     Attributes:
         grid: n.  order: u.  tokens: N = n*n.
-        delta_max: max displacement (Def. displacement).
-        mismatch: ``(u, u)`` int64, ``mismatch[g, h] = m(g, h) =
-            #{i : tau~(g)(tau~(h)(i)) != tau~(g+h)(i)}`` (function composition).
-        fro: ``(u, u)`` float64, ``||D(g, h)||_F = sqrt(2 m(g, h))``.
-        max_mismatch: max m.  mismatch_fraction: max m / N.  defect_fro: sqrt(2 max m).
+        delta_max: max displacement (Def. displacement; :func:`displacement`).
+        mismatch: ``(u, u)`` int64, ``mismatch[g, h] = m(g, h)`` = the number of non-zero rows
+            of D(g, h) (permutations: ``#{i : tau~(g)(tau~(h)(i)) != tau~(g+h)(i)}``).
+        fro: ``(u, u)`` float64, ``||D(g, h)||_F`` (permutations: ``sqrt(2 m(g, h))``).
+        rel_fro: ``(u, u)`` float64, ``||D(g, h)||_F / ||T(g + h)||_F`` (permutations:
+            ``sqrt(2 m / N)``), the figure that compares across schemes.
+        max_mismatch: max m.  mismatch_fraction: max m / N.  defect_fro: max ||D||_F.
         nonzero_pairs: number of pairs (g, h) with m > 0.  total_pairs: u*u.
         worst_pair: the first (g, h) (row-major) attaining max m.
-        scheme: the tie-breaking scheme of tau~ ("paper" or "consistent").
+        scheme: the scheme of tau~ (:data:`SCHEMES`).
         delta_per_element: ``(u,)`` float64, ``max_i delta_g(i)`` for every g.
     """
 
@@ -361,9 +512,16 @@ class DefectReport:
     worst_pair: tuple
     scheme: str = "paper"
     delta_per_element: torch.Tensor = field(default=None, repr=False)
+    rel_fro: torch.Tensor = field(default=None, repr=False)
+
+    @property
+    def max_rel_fro(self) -> float:
+        """max over (g, h) of ``||D(g, h)||_F / ||T(g + h)||_F``."""
+        return float(self.rel_fro.max())
 
     def as_dict(self, digits: int = 4) -> dict:
-        """The summary row of Table tab:defect_values as a JSON-ready dict (the CLI's keys).
+        """The summary row of Table tab:defect_values as a JSON-ready dict (the CLI's keys, and
+        ``max_rel_fro``: :attr:`max_rel_fro`).
 
         >>> representation_defect(16, 8, "paper").as_dict()["nonzero_pairs"]
         '34/64'
@@ -377,16 +535,18 @@ class DefectReport:
             "mismatch_fraction": round(self.mismatch_fraction, 6),
             "defect_fro": round(self.defect_fro, digits),
             "nonzero_pairs": f"{self.nonzero_pairs}/{self.total_pairs}",
+            "max_rel_fro": round(self.max_rel_fro, digits),
         }
 
     def per_element(self, digits: int = 4) -> list[dict]:
         """Per group element g: the defect that matters when the input is rotated by g.
 
         Keys: ``g``, ``degrees``, ``delta_max`` (max_i delta_g(i)), ``max_m_left`` (max_h
-        m(g, h)), ``max_m_right`` (max_h m(h, g)), ``mean_fro_right`` ((1/u) sum_h ||D(h, g)||_F)
-        and ``exact_subgroup_m`` (max over k in C_u cap C_4 of m(g, k) + m(k, g): zero for
-        every g exactly when tau~ commutes with the grid's exact quarter turns, which the
-        "consistent" scheme guarantees).  Frame averaging's residual at g is governed by the
+        m(g, h)), ``max_m_right`` (max_h m(h, g)), ``mean_fro_right`` ((1/u) sum_h ||D(h, g)||_F),
+        ``max_rel_fro_right`` (max_h ||D(h, g)||_F / ||T(h + g)||_F) and ``exact_subgroup_m`` (max
+        over k in C_u cap C_4 of m(g, k) + m(k, g): zero for every g exactly when tau~ commutes
+        with the grid's exact quarter turns, which the "consistent" and "bilinear" schemes
+        guarantee).  Frame averaging's residual at g is governed by the
         column m(., g): ``tau~(h + g) = tau~(h) o tau~(g)`` for every h makes it exact at g.
 
         >>> [r["max_m_right"] for r in representation_defect(8, 8, "consistent").per_element()]
@@ -405,19 +565,31 @@ class DefectReport:
                 "delta_max": round(float(self.delta_per_element[g]), digits),
                 "max_m_left": int(m[g].max()), "max_m_right": int(m[:, g].max()),
                 "mean_fro_right": round(float(self.fro[:, g].mean()), digits),
+                "max_rel_fro_right": round(float(self.rel_fro[:, g].max()), digits),
                 "exact_subgroup_m": max(int(m[g, k]) + int(m[k, g]) for k in K),
             })
         return rows
 
 
+def _sparse_rows(cols: torch.Tensor, vals: torch.Tensor, N: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Coalesce a sparse (N, N) matrix given row by row (``cols``, ``vals`` of shape (N, k): row
+    i has ``vals[i, l]`` at column ``cols[i, l]``, duplicates summed): (row, value) per entry."""
+    key = (torch.arange(N)[:, None] * N + cols).flatten()
+    uniq, inv = torch.unique(key, return_inverse=True)
+    return uniq // N, torch.zeros(uniq.numel(), dtype=vals.dtype).index_add_(0, inv, vals.flatten())
+
+
 def representation_defect(n, u, scheme: str = DEFAULT_SCHEME) -> DefectReport:
-    """Defect of nearest-neighbour reassignment for all ordered pairs (g, h) in C_u.
+    """Defect of the token reassignment for all ordered pairs (g, h) in C_u.
 
     Implements Def. defect via Prop. exact_cases (d): ``m(g, h) = #{i : [tau~(g) o
     tau~(h)](i) != tau~(gh)(i)}`` and ``||D(g, h)||_F = sqrt(2 m)``; reproduces Table
     tab:defect_values for C_8 on n = 14, 16, 24, 32 with ``scheme="paper"`` (see module
     docstring for the floating-point convention and the schemes).  Zero for u | 4 (Prop. exact_cases (a)); for C_8 zero on
-    C_4 x C_4 (Prop. exact_cases (c)).
+    C_4 x C_4 (Prop. exact_cases (c)).  For ``scheme="bilinear"`` the same figures of the
+    matrices ``D(g, h) = T(h) T(g) - T(g + h)`` (:class:`DefectReport`): m counts the tokens
+    whose row of D is non-zero, and ``rel_fro`` is the figure that compares with the
+    permutation schemes.
 
     >>> r = representation_defect(32, 8, "paper")
     >>> r.max_mismatch, round(r.mismatch_fraction, 3), f"{r.nonzero_pairs}/{r.total_pairs}"
@@ -427,38 +599,85 @@ def representation_defect(n, u, scheme: str = DEFAULT_SCHEME) -> DefectReport:
     >>> r = representation_defect(32, 8, "consistent")   # ties carried by the quarter turns
     >>> r.max_mismatch, f"{r.nonzero_pairs}/{r.total_pairs}"  # only 45-degree x 45-degree pairs
     (328, '16/64')
+    >>> r = representation_defect(8, 8, "bilinear")       # D(g, h) = T(h) T(g) - T(g+h)
+    >>> f"{r.nonzero_pairs}/{r.total_pairs}", round(r.max_rel_fro, 4), round(representation_defect(8, 8).max_rel_fro, 4)
+    ('16/64', 0.6922, 0.866)
     """
     n, u, scheme = check_grid(n), check_order(u), check_scheme(scheme)
-    tau, delta = _tables(n, u, scheme)
     N = n * n
-    comp = tau[:, tau]                                    # (g, h, i) -> tau[g, tau[h, i]]
     e = torch.arange(u)
-    target = tau[(e[:, None] + e[None, :]) % u]           # (g, h, i) -> tau[g+h, i]
-    m = (comp != target).sum(dim=-1)                      # (u, u)
+    if scheme in PERMUTATION_SCHEMES:
+        tau, delta = _tables(n, u, scheme)
+        comp = tau[:, tau]                                # (g, h, i) -> tau[g, tau[h, i]]
+        target = tau[(e[:, None] + e[None, :]) % u]       # (g, h, i) -> tau[g+h, i]
+        m = (comp != target).sum(dim=-1)                  # (u, u)
+        fro = torch.sqrt(2.0 * m.to(torch.float64))
+        rel = fro / math.sqrt(N)
+        defect_fro = math.sqrt(2 * int(m.max()))
+    else:
+        idx, w, delta = _bilinear(n, u)
+        m = torch.empty(u, u, dtype=torch.long)
+        fro = torch.empty(u, u, dtype=torch.float64)
+        norm = torch.stack([_sparse_rows(idx[h], w[h], N)[1].square().sum().sqrt() for h in range(u)])
+        for g in range(u):
+            for h in range(u):
+                # D(g, h) row by row from the sparse rows (<= 16 + 4 entries), never an (N, N) matrix:
+                # (T(h) T(g))[i, idx[g][a, l]] += w[h][i, k] w[g][a, l] with a = idx[h][i, k]
+                cols = torch.cat([idx[g][idx[h]].flatten(1), idx[(g + h) % u]], dim=1)   # (N, 20)
+                vals = torch.cat([(w[h][:, :, None] * w[g][idx[h]]).flatten(1), -w[(g + h) % u]], dim=1)
+                rows, dv = _sparse_rows(cols, vals, N)
+                fro[g, h] = dv.square().sum().sqrt()
+                m[g, h] = int(torch.unique(rows[dv.abs() > DEFECT_TOL]).numel())
+        rel = fro / norm[(e[:, None] + e[None, :]) % u]
+        defect_fro = float(fro.max())
     mmax = int(m.max())
     flat = int(torch.argmax((m == mmax).to(torch.int8)))
     return DefectReport(
-        grid=n, order=u, tokens=N, delta_max=float(delta.max()), mismatch=m,
-        fro=torch.sqrt(2.0 * m.to(torch.float64)), max_mismatch=mmax,
-        mismatch_fraction=mmax / N, defect_fro=math.sqrt(2 * mmax),
+        grid=n, order=u, tokens=N, delta_max=float(delta.max()), mismatch=m, fro=fro, max_mismatch=mmax,
+        mismatch_fraction=mmax / N, defect_fro=defect_fro,
         nonzero_pairs=int((m > 0).sum()), total_pairs=u * u, worst_pair=(flat // u, flat % u),
-        scheme=scheme, delta_per_element=delta.max(dim=1).values.clone(),
+        scheme=scheme, delta_per_element=delta.max(dim=1).values.clone(), rel_fro=rel,
     )
 
 
 # ----------------------------------------------------------------------------- apply side
+def _resample(x: torch.Tensor, n: int, u: int, h: int, d: int, scheme: str) -> torch.Tensor:
+    """``T(h)`` applied on token axis d of x (``out[.., i, ..] = sum_j T(h)[i, j] x[.., j, ..]``):
+    an index gather for the permutation schemes, 4 gathers and a weighted sum for "bilinear"
+    (the 4 terms added in a fixed order, so rows that a quarter turn maps onto each other are
+    computed with the same arithmetic: exact commutation survives in floating point)."""
+    if scheme in PERMUTATION_SCHEMES:
+        return x.index_select(d, _tables(n, u, scheme)[0][h].to(x.device))
+    _check_floating(x)
+    idx, w, _ = _bilinear(n, u)
+    idx, w = idx[h].to(x.device), w[h].to(device=x.device, dtype=x.dtype)   # (N, 4)
+    shape = (n * n,) + (1,) * (x.dim() - d - 1)
+    out = x.index_select(d, idx[:, 0]) * w[:, 0].reshape(shape)
+    for k in range(1, 4):
+        out = out + x.index_select(d, idx[:, k]) * w[:, k].reshape(shape)
+    return out
+
+
+def _check_floating(x: torch.Tensor) -> None:
+    if not x.is_floating_point():
+        raise ValueError(f"the bilinear scheme interpolates tokens: expected a floating-point tensor, "
+                         f"got dtype {x.dtype}")
+
+
 def rotate_tokens(x: torch.Tensor, n, u, g, dim: int = -2, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
     """Act with g on a token sequence: pull-back gather ``y[i] = x[tau~(g^-1)(i)]``.
 
     Args:
         x: tokens ``(..., N, D)`` (token axis ``dim``, default second to last), N = n*n.
         n, u, g: grid side, group order, element (any integer, reduced mod u).
-        scheme: tie-breaking of tau~ (:data:`SCHEMES`; both agree on quarter turns).
+        scheme: the scheme of tau~ (:data:`SCHEMES`; all agree on quarter turns).  With
+            ``"bilinear"`` (floating-point x only) ``y = T(-g) x``, the bilinear resampling.
     Returns:
         y of the same shape: output position i takes the token sitting where
-        R_g^-1 p_i lands.  For u | 4 this is the exact push-forward permutation
-        tau(g) of Sec. 3.2 / Prop. exact_equivariance (token j moves to tau(g)(j)), and
-        for patch tokens it matches :func:`cyclic.image.rotate_image` exactly.
+        R_g^-1 p_i lands (bilinear: the interpolation of the tokens around it).  For u | 4
+        this is the exact push-forward permutation tau(g) of Sec. 3.2 / Prop.
+        exact_equivariance (token j moves to tau(g)(j)), and for patch tokens it matches
+        :func:`cyclic.image.rotate_image` exactly.
 
     >>> x = torch.arange(9.).reshape(9, 1)
     >>> rotate_tokens(x, 3, 4, 1).reshape(3, 3)
@@ -469,8 +688,7 @@ def rotate_tokens(x: torch.Tensor, n, u, g, dim: int = -2, scheme: str = DEFAULT
     n, u = check_grid(n), check_order(u)
     g = check_element(g, u)
     d = _check_tokens(x, n, dim)
-    idx = _tables(n, u, check_scheme(scheme))[0][(-g) % u].to(x.device)
-    return x.index_select(d, idx)
+    return _resample(x, n, u, (-g) % u, d, check_scheme(scheme))
 
 
 def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
@@ -478,7 +696,8 @@ def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2, scheme: str = DEFA
 
     ``out[..., i, :] = x_rot[..., tau~(h)(i), :]``: given the tokens of the image rotated
     by h, return them at canonical positions.  Shapes ``(..., N, D)`` -> ``(..., N, D)``.
-    For u | 4, ``align_tokens(rotate_tokens(x, n, u, g), n, u, g) == x`` exactly.
+    For u | 4, ``align_tokens(rotate_tokens(x, n, u, g), n, u, g) == x`` exactly.  With
+    ``scheme="bilinear"`` (floating-point only) ``out = T(h) x_rot`` (:func:`token_resampling`).
 
     >>> x = torch.randn(2, 16, 3)
     >>> torch.equal(align_tokens(rotate_tokens(x, 4, 4, 3), 4, 4, 3), x)
@@ -487,7 +706,7 @@ def align_tokens(x_rot: torch.Tensor, n, u, h, dim: int = -2, scheme: str = DEFA
     n, u = check_grid(n), check_order(u)
     h = check_element(h, u)
     d = _check_tokens(x_rot, n, dim)
-    return x_rot.index_select(d, _tables(n, u, check_scheme(scheme))[0][h].to(x_rot.device))
+    return _resample(x_rot, n, u, h, d, check_scheme(scheme))
 
 
 def align_all_tokens(x: torch.Tensor, n, u, scheme: str = DEFAULT_SCHEME) -> torch.Tensor:
@@ -497,9 +716,11 @@ def align_all_tokens(x: torch.Tensor, n, u, scheme: str = DEFAULT_SCHEME) -> tor
         x: ``(..., u, N, D)``; ``x[..., h, :, :]`` are the tokens of the image rotated by h
            (e.g. a ViT applied to :func:`cyclic.image.rotate_all`).
     Returns:
-        ``(..., u, N, D)`` with ``out[..., h, i, :] = x[..., h, tau~(h)(i), :]``.
-        The invariant frame average (Eq. fa_inv) is ``x.mean(-3)``; Eq. fa_equi also applies
-        rho_reg(h^-1) to the features, which is not done here.
+        ``(..., u, N, D)`` with ``out[..., h, i, :] = x[..., h, tau~(h)(i), :]``; with
+        ``scheme="bilinear"`` (floating-point x) ``out[..., h, :, :] = T(h) x[..., h, :, :]``
+        (4 gathers and a weighted sum, :func:`token_resampling`).  The invariant frame
+        average (Eq. fa_inv) is ``x.mean(-3)``; Eq. fa_equi also applies rho_reg(h^-1) to
+        the features, which is not done here.
 
     >>> x = torch.randn(16, 5)
     >>> xs = torch.stack([rotate_tokens(x, 4, 4, h) for h in range(4)])   # (u, N, D)
@@ -512,6 +733,14 @@ def align_all_tokens(x: torch.Tensor, n, u, scheme: str = DEFAULT_SCHEME) -> tor
     if x.shape[-3] != u:
         raise ValueError(f"expected u = {u} group elements on axis -3, got {x.shape[-3]} (shape {tuple(x.shape)})")
     _check_tokens(x, n, -2)
-    idx = _tables(n, u, check_scheme(scheme))[0].to(x.device)   # (u, N)
-    idx = idx[:, :, None].expand(*x.shape[:-3], u, n * n, x.shape[-1])
-    return torch.gather(x, -2, idx)
+    lead, N, D = x.shape[:-3], n * n, x.shape[-1]
+    if check_scheme(scheme) in PERMUTATION_SCHEMES:
+        idx = _tables(n, u, scheme)[0].to(x.device)   # (u, N)
+        return torch.gather(x, -2, idx[:, :, None].expand(*lead, u, N, D))
+    _check_floating(x)
+    idx, w, _ = _bilinear(n, u)
+    idx, w = idx.to(x.device), w.to(device=x.device, dtype=x.dtype)   # (u, N, 4)
+    out = torch.gather(x, -2, idx[:, :, 0, None].expand(*lead, u, N, D)) * w[:, :, 0, None]
+    for k in range(1, 4):   # fixed order of the 4 terms (see _resample)
+        out = out + torch.gather(x, -2, idx[:, :, k, None].expand(*lead, u, N, D)) * w[:, :, k, None]
+    return out

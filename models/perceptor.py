@@ -54,7 +54,8 @@ def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
 
 def act_tokens(z: torch.Tensor, g: int, u: int, n: int, scheme: str = "consistent") -> torch.Tensor:
     """``A(g) z = [tau~(g) (x) rho_reg(g)] z`` for regular tokens ``(..., N, C*u)``; ``scheme``:
-    the tie-breaking of tau~ (:data:`cyclic.grid.SCHEMES`; both agree on the quarter turns)."""
+    the scheme of tau~ (:data:`cyclic.grid.SCHEMES`; all agree on the quarter turns; with
+    ``"bilinear"`` the token part is the resampling ``T(-g)`` of :func:`cyclic.token_resampling`)."""
     from cyclic import rotate_tokens
     C = z.shape[-1] // u
     return rotate_tokens(Rep.regular(u, C).act(g, z), n, u, g, scheme=scheme)
@@ -80,11 +81,17 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
             equivariant (to float round-off) on every quarter turn, for any u divisible by 4.
             ``"paper"``: the paper's independent argmin per element; its tie winners are not
             rotation-consistent, so C_8 / C_16 are inexact even on quarter turns (policies
-            trained before the option existed used it).
+            trained before the option existed used it).  ``"bilinear"`` (issue 21): the aligned copy
+            h is ``T(h) f(h.x)``, every token the bilinear interpolation of the 4 tokens around
+            R_h p_i (:func:`cyclic.token_resampling`) instead of the nearest one; it reduces to the
+            exact permutations on the quarter turns and commutes with them, so z_eq is exactly
+            equivariant there too, and it is closer to a rotation of a smooth token map at 45
+            degrees (what it buys end to end: RESULTS.md, "The representation defect").
     Returns:
         ``z_eq`` ``(B, N, D*u)``: D regular fields per token,
         ``z_eq[b, i, d, k] = (1/u) f(h.x)[tau~(h)(i), d]`` with ``h = -k mod u`` -- the ViT
-        tokens of the image rotated by h, re-indexed by tau~(h^-1) (cyclic.align_all_tokens)
+        tokens of the image rotated by h, re-indexed by tau~(h^-1) (cyclic.align_all_tokens;
+        bilinear: ``sum_j T(h)[i, j] f(h.x)[j, d]``)
         and lifted to the regular representation at slot h^-1 (rho_reg(h^-1) applied to the
         token placed at slot 0).  ``z_eq(g.x) = A(g) z_eq(x)`` exactly when tau~ is a
         homomorphism (u | 4), approximately for C_8 (the defect of App. "Equivariance Analysis");
@@ -117,10 +124,8 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
     if len(elems) == u:
         aligned = align_all_tokens(f, n, u, scheme=scheme)  # aligned[:, h, i] = f_h[tau~(h)(i)]
     else:
-        from cyclic import token_reassignment
-        tau = token_reassignment(n, u, scheme).to(f.device)  # (u, N)
-        idx = tau[elems]  # (|S|, N)
-        al = torch.gather(f, 2, idx[None, :, :, None].expand(B, -1, -1, D))
+        from cyclic import align_tokens
+        al = torch.stack([align_tokens(f[:, s], n, u, h, scheme=scheme) for s, h in enumerate(elems)], 1)
         aligned = al.mean(1, keepdim=True).expand(B, u, N, D).clone()
         aligned[:, elems] = al
     k = torch.arange(u, device=f.device)
@@ -341,7 +346,7 @@ class GroundedTokenGate(nn.Module):
     ``grounded' = tau(g) grounded`` (the fusion has no positions of its own, so it commutes with a
     permutation of the visual tokens), so the gate of token tau(g)(i) is the gate of token i, a
     scalar per field; a scalar times a regular field commutes with rho_reg(g).  Exact wherever
-    tau is (C_4; every quarter turn with ``reassignment="consistent"``).  W and b start at zero:
+    tau is (C_4; every quarter turn with ``reassignment="consistent"`` or ``"bilinear"``).  W and b start at zero:
     the gate starts as the identity (2 sigmoid(0) = 1).
     """
 

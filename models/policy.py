@@ -56,7 +56,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cyclic import EquivariantLinear, Rep, circular_mask, rotate_image
+from cyclic import SCHEMES, EquivariantLinear, Rep, circular_mask, rotate_image
 
 from .actor import ACTION_REPS, STATE_REP, EquiActor, clear_context_memos
 from .backbone import Backbone
@@ -129,7 +129,9 @@ class PolicyConfig:
                                   "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
                                   "none for the other variants")
     reassignment: str = config_field("consistent", "EquiVLA's token reassignment tau~: consistent (ties broken once per "
-                                           "quarter-turn orbit: exact on quarter turns) | paper (independent argmin)")
+                                           "quarter-turn orbit: exact on quarter turns) | paper (independent argmin) | "
+                                           "bilinear (bilinear resampling between patch centres, exact on quarter "
+                                           "turns; cyclic.grid)")
 
     def __post_init__(self):
         """Validate every field (a ``ValueError`` names the field, the value and what is allowed)."""
@@ -205,7 +207,7 @@ POLICY_RULES = {
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
     "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
-    "reassignment": ("choice", ("consistent", "paper")), "grounding": ("choice", ("",) + GROUNDINGS),
+    "reassignment": ("choice", SCHEMES), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
 

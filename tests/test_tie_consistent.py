@@ -100,7 +100,7 @@ def test_consistent_defect_table(n):
 
 
 def test_scheme_argument_checked():
-    assert check_scheme("paper") == "paper" and set(SCHEMES) == {"paper", "consistent"}
+    assert check_scheme("paper") == "paper" and set(SCHEMES) == {"paper", "consistent", "bilinear"}
     for bad in ("Paper", None, 1):
         with pytest.raises(ValueError, match="reassignment scheme must be one of"):
             token_reassignment(4, 8, bad)
@@ -177,10 +177,10 @@ def test_frame_average_exact_on_quarter_turns(u):
 BK = dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
 
 
-def _policy(u):
+def _policy(u, **kw):
     from models.policy import build_policy
     torch.manual_seed(0)
-    p = build_policy("equivla", u, fields=4, depth=1, heads=2, horizon=4, n_action_steps=4, backbone_kwargs=BK)
+    p = build_policy("equivla", u, fields=4, depth=1, heads=2, horizon=4, n_action_steps=4, backbone_kwargs=BK, **kw)
     p.fit_normalizer(torch.randn(200, 6) * 0.3, torch.randn(200, p.action_dim) * 0.1)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():  # random weights everywhere (un-zeroes adaLN / psi_inv inits too)
@@ -240,8 +240,9 @@ def test_equivla_exact_on_every_quarter_turn_end_to_end(u, monkeypatch):
 
 # ----------------------------------------------------------------------------- CLI
 def test_defect_cli_schemes(capsys):
-    """--scheme paper (the default) keeps the paper's output; consistent / all add the new table
-    and the per-element defect."""
+    """--scheme paper (the default) keeps the paper's output; consistent / all add the new tables
+    (all: every scheme, tests/test_bilinear_reassignment.py checks the bilinear one) and the
+    per-element defect."""
     import json
 
     from cyclic.defect import main
@@ -251,12 +252,12 @@ def test_defect_cli_schemes(capsys):
     assert capsys.readouterr().out == default and "38/64" in default and "ties" not in default
     main(["--grid", "14", "16", "--scheme", "all"])
     out = capsys.readouterr().out
-    assert "paper ties" in out and "consistent ties" in out and out.count("per element g") == 4
+    assert "paper ties" in out and "consistent ties" in out and out.count("per element g") == 6
     assert "38/64" in out and "16/64" in out
     main(["--grid", "16", "--scheme", "all", "--json"])
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert [r["scheme"] for r in rows] == ["paper", "consistent"]
-    assert [r["nonzero_pairs"] for r in rows] == ["34/64", "16/64"]
+    assert [r["scheme"] for r in rows] == ["paper", "consistent", "bilinear"]
+    assert [r["nonzero_pairs"] for r in rows] == ["34/64", "16/64", "16/64"]
     pe = {r["scheme"]: r["per_element"] for r in rows}
     assert [e["max_m_right"] for e in pe["consistent"]][0::2] == [0, 0, 0, 0]
     assert [e["max_m_right"] for e in pe["paper"]][2::2] == [2, 2, 2]
