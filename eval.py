@@ -138,9 +138,12 @@ def _print_angle_table(name, out, a):
         print(f"{Path(run).name:<28}" + "".join(f"{100 * v['success_rate']:>6.0f}%" for v in r.values()))
 
 
-def eval_observations(task_list, m: int, image_size=64, control="relative", seed_base=None):
-    """M evaluation observations (reset + a few scripted-expert steps), batched as a dict."""
+def eval_observations(task_list, m: int, image_size=None, control="relative", seed_base=None):
+    """M evaluation observations (reset + a few scripted-expert steps), batched as a dict;
+    ``image_size`` None: the camera's (``sim.scene.IMAGE_SIZE``)."""
     import gymnasium as gym
+    from sim.scene import IMAGE_SIZE
+    image_size = IMAGE_SIZE if image_size is None else image_size
 
     import sim
 

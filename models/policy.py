@@ -18,7 +18,7 @@
   ``p_c = sum_i softmax_i(l_c(z_ctx_i)) pos_i`` -- K rho_1 vectors that rotate with the scene
   (weights permuted by tau(g), ``pos_{tau(g) i} = R(g theta) pos_i``), feeding the focus head
   and the action head's state token.  Both exact wherever tau is (C_4; the quarter turns of
-  C_8 with ``reassignment="consistent"``).
+  C_8 with ``reassignment="consistent"`` or ``"bilinear"``).
 
 ``build_policy(variant, group_order, ...) -> Policy``.  Policy interface:
 

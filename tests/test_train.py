@@ -126,8 +126,10 @@ def test_eval_subcommands(shared, capsys):
     r = json.loads(capsys.readouterr().out)
     res = r["results"][str(out)]
     assert res["episodes"] == 2 and 0 <= res["success_rate"] <= 1
-    # seeded: the same command prints the same per-episode outcomes
-    ev.main(["success", "--run", str(out), "--episodes", "2", "--workers", "2", "--json"])
+    # seeded: the same command prints the same per-episode outcomes (the same --workers: another
+    # worker count batches the policy's calls differently, equal only up to float round-off,
+    # which a random policy's flailing episodes can amplify; sim/rollout.py's docstring)
+    ev.main(["success", "--run", str(out), "--episodes", "2", "--workers", "1", "--json"])
     again = json.loads(capsys.readouterr().out)["results"][str(out)]
     assert [t["per_episode"] for t in again["tasks"].values()] == [t["per_episode"] for t in res["tasks"].values()]
     ev.main(["equivariance", "--run", str(out), "--observations", "2", "--json"])
