@@ -269,16 +269,24 @@ def _consistent_impl(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor]:
         if not torch.equal(tau[:, P[j]], P[j][tau]):
             raise RuntimeError(f"internal error: consistent reassignment for n={n}, u={u} does not "
                                f"commute with the exact rotation {j * s}")
-    # delta_h(i) = || p_{tau~(h)(i)} - R_h p_i || with the formula of _tables_impl
+    delta = _displacement(n, u, tau[:, :, None])  # delta_h(i) = || p_{tau~(h)(i)} - R_h p_i ||
+    return tau, delta
+
+
+def _displacement(n: int, u: int, idx: torch.Tensor, w: torch.Tensor | None = None) -> torch.Tensor:
+    """``(u, N)`` float64 delta_h(i) = || sum_k w[h, i, k] p_{idx[h, i, k]} - R_h p_i || (Def.
+    displacement): ``idx`` ``(u, N, K)`` source tokens of each output token, ``w`` ``(u, N, K)``
+    their weights (None: one source of weight 1, a permutation's)."""
     p = _centers(n)
     x, y = p[:, 0], p[:, 1]
-    delta = torch.empty(u, N, dtype=torch.float64)
+    delta = torch.empty(u, p.shape[0], dtype=torch.float64)
     for h in range(u):
         cs, sn = _cos_sin(h, u)
-        qx, qy = cs * x - sn * y, sn * x + cs * y
-        dx, dy = qx - x[tau[h]], qy - y[tau[h]]
+        src = p[idx[h]]  # (N, K, 2)
+        cen = src[:, 0] if w is None else (w[h, :, :, None] * src).sum(dim=1)  # (N, 2)
+        dx, dy = cen[:, 0] - (cs * x - sn * y), cen[:, 1] - (sn * x + cs * y)
         delta[h] = torch.sqrt(dx * dx + dy * dy)
-    return tau, delta
+    return delta
 
 
 def _cos_sin(h: int, u: int) -> tuple[float, float]:
@@ -379,15 +387,7 @@ def _bilinear_impl(n: int, u: int) -> tuple[torch.Tensor, torch.Tensor, torch.Te
                 not torch.equal(idx[j * s, :, 0], P[j]) or not bool((w[j * s, :, 0] == 1.0).all()):
             raise RuntimeError(f"internal error: bilinear resampling for n={n}, u={u} does not commute "
                                f"with the exact rotation {j * s}")
-    # delta_h(i) = || sum_k w[h, i, k] p_{idx[h, i, k]} - R_h p_i || (the centroid's displacement)
-    p = _centers(n)
-    x, y = p[:, 0], p[:, 1]
-    delta = torch.empty(u, N, dtype=torch.float64)
-    for h in range(u):
-        cs, sn = _cos_sin(h, u)
-        cen = (w[h, :, :, None] * p[idx[h]]).sum(dim=1)  # (N, 2)
-        dx, dy = cen[:, 0] - (cs * x - sn * y), cen[:, 1] - (sn * x + cs * y)
-        delta[h] = torch.sqrt(dx * dx + dy * dy)
+    delta = _displacement(n, u, idx, w)  # the centroid's displacement
     return idx, w, delta
 
 
