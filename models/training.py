@@ -123,9 +123,16 @@ def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: i
     safeio.write_json(root / LATEST, {"step": int(step), "dir": name})
     # the previous checkpoint, and any step directory a killed run renamed into place but never
     # made the latest: written by this function (format tag), superseded now
+    # (renamed to a ".step-NNNNNN.<random>.del" name first, so a kill inside rmtree leaves a
+    # directory only this function names, removed by the next call, not a half-deleted step-*
+    # without its manifest that would no longer look like ours)
     for d in sorted(root.glob("step-*")):
         if d != final and d.is_dir() and _is_ours(d):
-            shutil.rmtree(d)
+            trash = Path(tempfile.mkdtemp(dir=root, prefix=f".{d.name}.", suffix=".del"))
+            d.rename(trash / d.name)
+    for t in sorted(root.glob(".step-*.del")):
+        if t.is_dir():
+            shutil.rmtree(t)
     return final
 
 
