@@ -44,7 +44,7 @@ def epsilon_eq(policy, obs_batch: dict, elements=None, seed: int = 0, space: str
         a0 = policy.predict_action_chunk(obs_batch, noise=noise)
         errs, errs_raw = [], []
         for g in elements:
-            ag = policy.predict_action_chunk(policy.rotate_observation(obs_batch, g), noise=policy.rotate_actions(noise, g))
+            ag = policy.predict_action_chunk(policy.rotate_observation(obs_batch, g), noise=policy.rotate_noise(noise, g))
             target = policy.rotate_actions(a0, g)
             d_raw = (ag - target).reshape(B, -1).norm(dim=1)
             d = (policy.action_norm.normalize(ag) - policy.action_norm.normalize(target)).reshape(B, -1).norm(dim=1)

@@ -28,7 +28,8 @@
 * ``forward(batch) -> (loss, info)``: flow-matching loss, Eq. (flow_loss).
 * ``predict_action_chunk(obs, noise=None) -> (B, H, A)`` raw action units (Euler, K steps).
 * ``select_action(obs)`` with an action queue of ``n_action_steps``; ``reset()``.
-* ``fit_normalizer(states, actions)``; ``rotate_observation(obs, g)``; ``rotate_actions(a, g)``.
+* ``fit_normalizer(states, actions)``; ``rotate_observation(obs, g)``; ``rotate_actions(a, g)``;
+  ``rotate_noise(eps, g)``.
 
 Flow matching (GR00T N1.5): ``a_k = (1 - k) eps + k a`` (normalised actions), target ``a - eps``;
 flow time ``k = (s - b) / s`` with ``b ~ Beta(1.5, 1)`` and ``s = 0.999`` -- concentrated near
@@ -74,6 +75,9 @@ GROUNDINGS = ("none", "fused")  # EquiVLA perception: the paper's, or language-g
 
 AXIS_REP = "2xR2"  # axis_aux: (cos 2 yaw, sin 2 yaw) of the object to move and of its destination
 HINT_REP = "2xR1 + 4x0"  # axis_hint: grasp and place gripper yaws (cos, sin), then their turns' cos/sin
+# yaw_relative: the absolute action [x, y, z, cos, sin, width] with its yaw as the turn from the
+# gripper's yaw (invariant), as the action head predicts it (Policy.yaw_to_head)
+YAW_RELATIVE_REP = "1xR1 + 1x0 + 2x0 + 1x0"
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
 
 
@@ -124,6 +128,9 @@ class PolicyConfig:
                                    "imply (grasp: the object's axis nearest the gripper's; place: the gripper turned "
                                    "by the object-to-destination angle), as rho_1 vectors and invariant cos/sin "
                                    "(Policy.yaw_hints)")
+    yaw_relative: bool = config_field(False, "absolute control, beyond the paper: the action head predicts each chunk "
+                                      "step's yaw as the turn from the gripper's yaw at the observation ((cos, sin), "
+                                      "invariant) and the policy turns it back (Policy.yaw_to_head)")
     grounding: str = config_field("", "EquiVLA's language grounding: none (the paper's perception) | fused (beyond "
                                   "the paper: the fusion sees the aligned frame-averaged tokens; a per-token language "
                                   "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
@@ -162,6 +169,10 @@ class PolicyConfig:
             raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
         if self.axis_hint and not self.axis_aux:
             raise ValueError("axis_hint needs axis_aux (it is computed from the predicted axes)")
+        if self.yaw_relative and (self.control != "absolute" or self.action_rep != ACTION_REPS["absolute"]):
+            raise ValueError(f"yaw_relative needs control='absolute' with its action rep {ACTION_REPS['absolute']!r} "
+                             f"(the yaw (cos, sin) at action[3:5]), got control={self.control!r}, "
+                             f"action_rep={self.action_rep!r}")
         if self.axis_aux and self.variant == "equivla" and self.grounding != "fused":
             raise ValueError("axis_aux on EquiVLA needs grounding='fused' (its invariant keypoint attention)")
 
@@ -207,6 +218,7 @@ POLICY_RULES = {
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
     "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
+    "yaw_relative": ("bool", None),
     "reassignment": ("choice", SCHEMES), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
@@ -365,6 +377,9 @@ class Policy(nn.Module):
         self.state_dim, self.action_dim = self.state_rep.dim, self.action_rep.dim
         self.state_norm = Normalizer(self.state_rep, self.u)
         self.action_norm = Normalizer(self.action_rep, self.u)
+        # what the action head predicts: the action, or with yaw_relative its yaw as the
+        # (invariant) turn from the gripper's yaw (yaw_to_head)
+        self.head_action_rep = YAW_RELATIVE_REP if c.yaw_relative else c.action_rep
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
         K, n = int(c.keypoints), backbone.grid
@@ -388,14 +403,14 @@ class Policy(nn.Module):
             self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n) if K else None
             self.token_gate = GroundedTokenGate(Dc, c.fields, self.u) if c.grounding == "fused" else None
             self.ground_keypoints = SpatialKeypoints(Dc, K, n) if (K and c.grounding == "fused") else None
-            self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
+            self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=self.head_action_rep,
                                    context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim,
                                    extra_rep=head_extra, **common)
         else:
             self.psi = ResidualMLP(D, Dc)
             self.keypoint_head = SpatialKeypoints(Dc, K, n) if K else None
             if c.variant == "equiactor":
-                self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=c.action_rep,
+                self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=self.head_action_rep,
                                        context="invariant", ctx_dim=Dc, extra_rep=head_extra, **common)
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
@@ -612,7 +627,7 @@ class Policy(nn.Module):
         feats = self._features_from(batch, B)
         ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
         extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
-        an = self.action_norm.normalize(a)
+        an = self.yaw_to_head(self.action_norm.normalize(a), s_raw)
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         axis = self._axis_loss(kp, batch.get("focus_axis"), an.device)
         if n > 1:  # sample j of observation b sits at row b * n + j
@@ -709,7 +724,32 @@ class Policy(nn.Module):
                 x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn, extra) / K
         finally:
             clear_context_memos(self.actor)
-        return self.action_norm.unnormalize(x)
+        return self.action_norm.unnormalize(self.yaw_from_head(x, s))
+
+    def _gripper_yaw(self, state_raw: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, 2)``: the gripper's unit (cos, sin) yaw, ``state_raw[:, 3:5]`` (``sim.STATE_REP``)."""
+        c = state_raw[:, 3:5]
+        return (c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8))[:, None, :]
+
+    def yaw_to_head(self, an: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
+        """Normalised actions ``(B, H, A)`` -> what the action head predicts (``yaw_relative``;
+        identity without it).  Each step's yaw ``y = an[..., 3:5]`` (a unit rho_1 vector, which the
+        normaliser leaves as is) becomes ``r = y conj(c)`` (complex product), ``c`` the gripper's
+        yaw at the observation (``state_raw`` ``(B, >= 5)``, raw units): the turn from the current
+        yaw.  Rotating the scene by theta multiplies ``y`` and ``c`` by e^{i theta}, so ``r`` is
+        invariant (``YAW_RELATIVE_REP``) and :meth:`yaw_from_head` (``y = r c``) rotates back:
+        exactly equivariant for every theta."""
+        if not self.config.yaw_relative:
+            return an
+        r = _cmul(an[..., 3:5], self._gripper_yaw(state_raw), conj_b=True)
+        return torch.cat([an[..., :3], r, an[..., 5:]], -1)
+
+    def yaw_from_head(self, x: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`yaw_to_head`: ``(B, H, A)`` head output -> normalised actions."""
+        if not self.config.yaw_relative:
+            return x
+        y = _cmul(x[..., 3:5], self._gripper_yaw(state_raw))
+        return torch.cat([x[..., :3], y, x[..., 5:]], -1)
 
     def reset(self):
         self._queue.clear()
@@ -742,6 +782,10 @@ class Policy(nn.Module):
         a = _fit_array(actions, "actions", self.action_dim, self.action_rep, (2, 3))
         self.state_norm.fit(s.reshape(-1, self.state_dim))
         self.action_norm.fit(a.reshape(-1, self.action_dim))
+        if self.config.yaw_relative and (bool((self.action_norm.scale[3:5] != 1).any())
+                                         or bool((self.action_norm.offset[3:5] != 0).any())):
+            raise ValueError("fit_normalizer: yaw_relative needs the actions' yaw entries [3:5] to be unit "
+                             "(cos, sin) vectors (the normaliser then leaves them as is); these are not")
         return self
 
     # ------------------------------------------------------------------ the rollout protocol (sim.rollout)
@@ -778,6 +822,14 @@ class Policy(nn.Module):
     def rotate_actions(self, a, g: int) -> torch.Tensor:
         """``rho_a(g) a`` per horizon step, ``(..., A)`` (commutes with the normaliser)."""
         return self.action_rep.act(g, _tensor(a, "actions"))
+
+    def rotate_noise(self, noise, g: int) -> torch.Tensor:
+        """``g`` acting on a flow sampler's initial noise ``(..., H, A)``: by the representation of
+        what the action head predicts (``head_action_rep``; ``rotate_actions`` unless
+        ``yaw_relative`` makes the yaw entries invariant), so ``predict_action_chunk(g.o,
+        rotate_noise(eps, g)) == rotate_actions(predict_action_chunk(o, eps), g)`` for an exactly
+        equivariant policy (Prop. flow_equivariance (ii))."""
+        return Rep(self.head_action_rep, self.u).act(g, _tensor(noise, "noise"))
 
     def num_parameters(self) -> dict:
         tr = sum(p.numel() for p in self.parameters() if p.requires_grad)

@@ -128,7 +128,7 @@ def measure(policy, observations: list[dict], noise: torch.Tensor) -> dict:
     res = {k: [] for k in MEASURES}
     for g, og in enumerate(observations):
         fg = policy.encode_frames(og["top"], og["wrist"])
-        ag = policy.predict_action_chunk(og, noise=policy.rotate_actions(noise, g))
+        ag = policy.predict_action_chunk(og, noise=policy.rotate_noise(noise, g))
         res["chunk"].append(_rel(ag, policy.rotate_actions(a0, g)))
         res["z_eq"].append(_rel(fg["z_eq"], act_tokens(f0["z_eq"], g, u, n, scheme=scheme)))
         res["z_al"].append(_rel(aligned_invariant(fg["z_eq"], u), rotate_tokens(al0, n, u, g, scheme=scheme)))
