@@ -11,6 +11,7 @@
 #                                              # tasks-a / tasks-b: one) and their focus diagnostic
 #   QUEUE=align bash experiments/reproduce.sh  # only table 1f: single-task `align` runs and their failure modes
 #   QUEUE=tasks-new bash experiments/reproduce.sh  # only table 1b's current-design rows (two queues)
+#   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
 # `place` runs (tables 1-6): one block, one pad, relative control, 100 demos, 2000 steps, lr 6e-4,
@@ -138,6 +139,34 @@ tasks_new_others() {  # tasks_new_others SEED...: the baseline and EquiActor wit
     for v in baseline equiactor; do COMMON="" success runs/all-$v-axis-hint-s$s --variant $v --seed $s $NEW_RECIPE; done
   done
 }
+tasks_new_yaw() {  # tasks_new_yaw SEED...: the new EquiVLA with the yaw as a turn from the gripper's (--yaw-relative)
+  local s r
+  for s in "$@"; do
+    r=runs/all-grounded-axis-hint-yrel-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE --yaw-relative || return 1
+    result "$R/success-all-grounded-axis-hint-yrel-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+      --seed-base 900000
+    result "$R/success-all-grounded-axis-hint-yrel-s$s.json" success --run $r --episodes 50 --workers 1
+  done
+}
+tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
+  local s
+  for s in 0 1; do
+    [ -d runs/all-grounded-axis-hint-s$s/policy ] && result "$R/success-all-grounded-axis-hint-s$s-validation.json" \
+      success --run runs/all-grounded-axis-hint-s$s --episodes 50 --workers 1 --seed-base 900000
+    result "$R/equivariance-all-s$s.json" equivariance --run runs/all-baseline-axis-hint-s$s \
+      --run runs/all-equiactor-axis-hint-s$s --run runs/all-grounded-axis-hint-s$s --observations 32 \
+      --plot "$R/equivariance_polar_all_s$s.png"
+  done
+}
+narrow_new() {  # table 2b: the main job's configuration trained narrow, two seeds, 50 episodes per angle
+  local s r
+  for s in 0 1; do
+    r=runs/narrow-grounded$([ $s = 0 ] || echo -s$s)
+    COMMON="" train $r --narrow --seed $s --eval-episodes 0 || return 1
+    result "$R/rotation50-$(basename $r).json" rotation --run $r --episodes 50 --workers 1
+  done
+}
 tasks_analyses() {
   # the focus diagnostic under table 1b (seed 1): the focus head's error and its shift under a
   # swapped instruction, on each task's held-out demonstrations
@@ -211,6 +240,7 @@ align_job() {
 
 case "${QUEUE:-all}" in
   main) main_job ;;
+  narrow-new) narrow_new ;;
   align) align_job ;;
   a) place_setup; queue_a ;;
   b) place_setup; queue_b ;;
@@ -221,10 +251,11 @@ case "${QUEUE:-all}" in
   tasks-a) tasks_setup; tasks_a; tasks_analyses ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
-    { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait ;;
+    { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait
+    tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
-case "${QUEUE:-all}" in tasks*|main|align) ;; *) place_analyses ;; esac
+case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

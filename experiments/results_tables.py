@@ -154,6 +154,28 @@ def angle_table(d, kind, title, episodes=10, away=()):
               + "".join(far_cell))
 
 
+def _table_rotation50(d: Path) -> None:
+    """Table 2b: the grounded EquiVLA trained narrow, 50 episodes per angle, both training seeds;
+    each angle's success against the 0-degree (in-distribution) one (issue 20: within 15 points)."""
+    rows = [(s, load(d, f"rotation50-narrow-grounded{'' if s == 0 else '-s1'}.json")) for s in (0, 1)]
+    if not any(j for _, j in rows):
+        return
+    print("\n### 2b. Rotation generalisation of the grounded EquiVLA, 50 episodes per angle (Wilson 95% CI)\n")
+    angles = None
+    for s, j in rows:
+        if not j:
+            continue
+        sr = next(iter(j["success_rate"].values()))
+        if angles is None:
+            angles = list(sr)
+            print("| seed | " + " | ".join(f"{a} deg" for a in angles) + " | successes | worst angle - 0 deg |")
+            print("|---|" + "---|" * (len(angles) + 2))
+        k = {a: round(sr[a] * 50) for a in angles}
+        worst = min(k[a] - k[angles[0]] for a in angles) * 2
+        print(f"| {s} | " + " | ".join(f"{k[a]}/50" for a in angles) + f" | {sum(k.values())}/{50 * len(angles)} | "
+              f"{worst:+d} points |")
+
+
 def angle_plot(d, kind, title, out, episodes=10) -> Path | None:
     """The per-angle success of ``{kind}-narrow-{variant}.json`` (``episodes`` per angle, as
     ``angle_table``) as a PNG ``out``, one line per method, Wilson 95% error bars (``sim.plots``);
@@ -335,6 +357,27 @@ def _table_equivariance(d: Path) -> None:
                       + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + " |")
 
 
+def _table_equivariance_tasks(d: Path) -> None:
+    """Table 3b: epsilon_eq of the four-task current-recipe policies (table 1b), both seeds."""
+    rows = [(s, load(d, f"equivariance-all-s{s}.json")) for s in (0, 1)]
+    if not any(j for _, j in rows):
+        return
+    print("\nThe four-task policies of the current recipe (table 1b), C_8, 32 observations per seed:\n")
+    print("| method | seed | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) | x baseline |\n|---|---|---|---|---|")
+    ratios = {}
+    for s, j in rows:
+        res = (j or {}).get("results", {})
+        base = next((r["mean"] for r in res.values() if r["variant"] == "baseline"), None)
+        for run, r in res.items():
+            x = base / r["mean"] if base and r["mean"] > 0 else None
+            if r["variant"] != "baseline" and x:
+                ratios.setdefault(r["variant"], []).append(x)
+            ratio = f"{x:.1f}x smaller" if x and r["variant"] != "baseline" else "1"
+            print(f"| {r['variant']} (`{Path(run).name}`) | {s} | {r['mean']:.3f} +- {r['std']:.3f} | "
+                  + ", ".join(f"{v:.3f}" for v in r["per_angle"]) + f" | {ratio} |")
+    print("\n" + "; ".join(f"{v}: {min(x):.1f}-{max(x):.1f}x smaller than the baseline" for v, x in ratios.items()))
+
+
 def _table_sample_efficiency(d: Path) -> None:
     """Table 4: success with 10%, 40% and 100% of the demonstrations."""
     print("\n### 4. Sample efficiency (fraction of the 100 demonstrations; 50 episodes)\n")
@@ -379,7 +422,9 @@ def main():
     _table_align(d)
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
+    _table_rotation50(d)
     _table_equivariance(d)
+    _table_equivariance_tasks(d)
     _table_sample_efficiency(d)
     _table_group_order(d)
     angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
