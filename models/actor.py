@@ -74,6 +74,61 @@ def _merge_heads(t):
     return t.transpose(1, 2).flatten(-2)
 
 
+def _fold_queries(q, n):
+    """``(B*n, heads, L, dh) -> (B, heads, n*L, dh)``: the queries of the ``n`` rows ``b*n + j`` that
+    share context ``b`` stacked along the query axis (each query attends independently, so
+    attending to context ``b`` once with the stacked queries is the same function)."""
+    return q if n == 1 else q.unflatten(0, (-1, n)).transpose(1, 2).flatten(2, 3)
+
+
+def _unfold_queries(y, n):
+    """The inverse of :func:`_fold_queries`: ``(B, heads, n*L, dh) -> (B*n, heads, L, dh)``."""
+    return y if n == 1 else y.unflatten(2, (n, -1)).transpose(1, 2).flatten(0, 1)
+
+
+def _mask_bias(mask, dtype):
+    """Bool attention mask (True = attend) -> additive ``0 / -inf`` of the same (broadcastable) shape:
+    ``s + bias`` is ``s.masked_fill(~mask, -inf)`` exactly, with a pass-through backward."""
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, float("-inf"))
+
+
+def _attention(q, k, v, mask=None, dropout=0.0):
+    """``softmax(q k^T / sqrt(dh) [masked]) v`` with q ``(B, h, L, dh)``, k/v ``(B, h, S, dh)``,
+    ``mask`` None or bool broadcastable to ``(B, h, L, S)`` (True = attend).  The same function
+    as ``F.scaled_dot_product_attention``; while autograd records (training) and without
+    dropout it is written out as two matmuls and a softmax, which for these short sequences
+    (tens of queries, <= a few hundred keys) runs forward + backward 2-3x faster on CPU than
+    the fused kernel."""
+    if not torch.is_grad_enabled() or dropout or torch.compiler.is_compiling():
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
+    s = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
+    if mask is not None:
+        s = s + _mask_bias(mask, s.dtype)
+    return s.softmax(-1) @ v
+
+
+def _split_attention(q, k_reg, v_reg, k_inv, v_inv, mask, u):
+    """Attention of regular queries to ``[regular tokens; lifted invariant tokens]`` with the lifted
+    tokens kept as their distinct values (the same function as attending to the concatenation
+    ``[k_reg; k_inv (x) 1_u]``, ``[v_reg; v_inv (x) 1_u]``).
+
+    Shapes: ``q`` ``(B, h, L, dh)`` with ``dh = f*u`` (f fields per head, field-major),
+    ``k_reg``/``v_reg`` ``(B, h, S1, dh)``, ``k_inv``/``v_inv`` ``(B, h, S2, f)``, ``mask`` None
+    or bool broadcastable to ``(B, h, L, S1 + S2)`` (True = attend).  A constant field's score is ``q . (k (x) 1_u) =
+    (sum_g q[., g]) . k``, and its value contributes ``(a v) (x) 1_u``: the invariant tokens cost
+    f instead of f*u per key.  One softmax over all S1 + S2 keys.  Returns ``(B, h, L, dh)``."""
+    sc = q.shape[-1] ** -0.5
+    q = q * sc
+    s_reg = q @ k_reg.transpose(-1, -2)
+    s_inv = q.unflatten(-1, (-1, u)).sum(-1) @ k_inv.transpose(-1, -2)
+    s = torch.cat([s_reg, s_inv], -1)
+    if mask is not None:
+        s = s + _mask_bias(mask, s.dtype)
+    S1 = k_reg.shape[-2]
+    a = s.softmax(-1)
+    return a[..., :S1] @ v_reg + (a[..., S1:] @ v_inv).repeat_interleave(u, dim=-1)
+
+
 def clear_context_memos(module: nn.Module) -> None:
     """Drop every :func:`memo_context_kv` memo under ``module``: a policy calls this at the start
     and end of each action chunk, so a memo never outlives the chunk it was made for (and never
@@ -128,7 +183,13 @@ class EquiActorLayer(nn.Module):
       group axis of every field, and a block-circulant map sends constant fields to constant
       fields (through the row sums of its circulant blocks), so its keys/values are computed
       from the ``ctx_fields`` distinct values and broadcast -- u^2 times less work for those
-      tokens.
+      tokens; their scores and values are not broadcast either (:func:`_split_attention`: a
+      constant key meets the group-summed query, u times narrower);
+    * in training the ``noise_samples`` draws of an observation share its context
+      (``repeats``): their queries are stacked (:func:`_fold_queries`) and attend to the
+      context's keys/values computed once, instead of to n copies of it;
+    * while autograd records, attention is written out (:func:`_attention`), which for these
+      short sequences is faster forward + backward on CPU than the fused kernel.
     """
 
     def __init__(self, fields, heads, u, cond_dim, context, ctx_fields, ctx_dim):
@@ -154,34 +215,66 @@ class EquiActorLayer(nn.Module):
             return _split_heads(a.k(ctx), h), _split_heads(v, h)
         if not isinstance(ctx, tuple):
             return _split_heads(a.k(ctx), h), _split_heads(a.v(ctx), h)
-        reg, inv = ctx  # (B, S1, ctx_fields*u) regular, (B, S2, ctx_fields): the constant fields inv (x) 1_u
-        kv = []
+        k_reg, v_reg, k_inv, v_inv = self._context_parts(ctx)
+        const = lambda t: t.repeat_interleave(u, dim=-1)  # noqa: E731  (B, h, S2, f) -> (B, h, S2, f*u)
+        return torch.cat([k_reg, const(k_inv)], 2), torch.cat([v_reg, const(v_inv)], 2)
+
+    def _context_parts(self, ctx):
+        """Keys/values of ``ctx = (regular (B, S1, ctx_fields*u), invariant fields (B, S2, ctx_fields))``:
+        ``(k_reg, v_reg)`` ``(B, heads, S1, dh)`` and the distinct values ``(k_inv, v_inv)`` ``(B, heads,
+        S2, dh/u)`` of the constant keys/values of the lifted tokens."""
+        a, h, u = self.cross, self.heads, self.u
+        reg, inv = ctx  # the constant fields inv (x) 1_u
+        out = []
         for lin in (a.k, a.v):
             W, b = _dense(lin)
             Ws = W[::u].unflatten(1, (-1, u)).sum(-1)  # (fields, ctx_fields): row sums of the circulant blocks
-            const = F.linear(inv, Ws, None if b is None else b[::u]).repeat_interleave(u, dim=-1)
-            kv.append(_split_heads(torch.cat([F.linear(reg, W, b), const], 1), h))
-        return tuple(kv)
+            out.append((_split_heads(F.linear(reg, W, b), h),
+                        _split_heads(F.linear(inv, Ws, None if b is None else b[::u]), h)))
+        (k_reg, k_inv), (v_reg, v_inv) = out
+        return k_reg, v_reg, k_inv, v_inv
 
-    def forward(self, x, c, ctx, ctx_mask):
-        a = self.cross
+    def _self_attention(self, h):
+        """``self.self_attn(h)`` (the same function) with the attention of :func:`_attention`."""
+        a = self.self_attn
+        if not torch.is_grad_enabled() or (a.dropout and a.training) or torch.compiler.is_compiling():
+            return a(h)
+        if a.kv_fields == a.fields and all(m.bias is not None for m in (a.q, a.k, a.v)):
+            q, k, v = a._qkv(h).chunk(3, dim=-1)  # the module's own fused Q/K/V projection
+        else:
+            q, k, v = a.q(h), a.k(h), a.v(h)
+        q, k, v = (_split_heads(t, a.heads) for t in (q, k, v))
+        return a.out(_merge_heads(_attention(q, k, v)))
+
+    def forward(self, x, c, ctx, ctx_mask, repeats: int = 1):
+        """``x`` ``(B*repeats, L, fields*u)``, ``c`` ``(B*repeats, cond_dim)``; ``ctx`` (and ``ctx_mask``
+        ``(B, S)``) of batch B: row ``b*repeats + j`` of ``x`` reads context ``b`` (its queries are
+        stacked with those of the other rows of ``b``, :func:`_fold_queries`, so the context keys and
+        values are computed once per observation)."""
+        a, h, u = self.cross, self.heads, self.u
+        drop = a.dropout if a.training else 0.0
+        q = _fold_queries(_split_heads(a.q(self.n1(x, c)), h), repeats)
+        mask = _ctx_mask(ctx_mask, h)
         if isinstance(ctx, tuple):  # (regular, invariant fields) from EquiActor.velocity
-            if ctx[0].shape[-1] != self.ctx_width or ctx[1].shape[-1] != self.ctx_width // self.u:
+            if ctx[0].shape[-1] != self.ctx_width or ctx[1].shape[-1] != self.ctx_width // u:
                 raise ValueError(f"EquiActor layer expected context parts of widths {self.ctx_width} and "
-                                 f"{self.ctx_width // self.u}, got {tuple(ctx[0].shape)} and {tuple(ctx[1].shape)}")
-            k, v = self._context_kv(ctx)
+                                 f"{self.ctx_width // u}, got {tuple(ctx[0].shape)} and {tuple(ctx[1].shape)}")
+            if drop:
+                k, v = self._context_kv(ctx)
+                y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
+            else:
+                y = _split_attention(q, *self._context_parts(ctx), mask, u)
         else:
             if ctx.shape[-1] != self.ctx_width:
                 raise ValueError(f"EquiActor layer expected {self.context} context of width {self.ctx_width}, "
                                  f"got {tuple(ctx.shape)}")
             k, v = memo_context_kv(self, ctx, (a.k, a.v), self._context_kv)
-        q = _split_heads(a.q(self.n1(x, c)), self.heads)
-        y = _merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=_ctx_mask(ctx_mask, self.heads),
-                                                        dropout_p=a.dropout if a.training else 0.0))
+            y = _attention(q, k, v, mask, drop)
+        y = _merge_heads(_unfold_queries(y, repeats))
         if self.context == "invariant":
-            y = y.repeat_interleave(self.u, dim=-1)  # invariant fields -> constant regular fields
+            y = y.repeat_interleave(u, dim=-1)  # invariant fields -> constant regular fields
         x = x + a.out(y)
-        x = x + self.self_attn(self.n2(x, c))
+        x = x + self._self_attention(self.n2(x, c))
         return x + self.mlp(self.n3(x, c))
 
 
@@ -275,8 +368,14 @@ class EquiActor(nn.Module):
         inv = F.linear(self.inv_lift[0](inv_context), W[::self.u], None if b is None else b[::self.u])
         return (self.ctx_norm(context), inv), self._cat_masks(context, context_mask, inv_context, inv_mask)
 
-    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state, extra=None):
+    def velocity_prepared(self, noisy, k, ctx, ctx_mask, state, extra=None, context_repeats: int = 1):
+        """:meth:`velocity` from a :meth:`prepare_context` (or ``_prepare_parts``) context."""
         B, H, A = noisy.shape
+        n = int(context_repeats)
+        cB = (ctx[0] if isinstance(ctx, tuple) else ctx).shape[0]
+        if n < 1 or cB * n != B:
+            raise ValueError(f"EquiActor: {B} noisy rows do not match a context batch of {cB} repeated "
+                             f"context_repeats={context_repeats} times")
         if H != self.horizon or A != self.action_rep.dim:
             raise ValueError(f"EquiActor expects noisy actions (B, {self.horizon}, {self.action_rep.dim}), got {tuple(noisy.shape)}")
         if state.shape[-1] != self.state_rep.dim:
@@ -291,17 +390,21 @@ class EquiActor(nn.Module):
         a = self.action_mid(F.gelu(self.action_in(noisy) + self.time_in(c)[:, None]))
         x = torch.cat([s, a], 1) + self.pos_proj(self.pos)
         for layer in self.layers:
-            x = layer(x, c, ctx, ctx_mask)
+            x = layer(x, c, ctx, ctx_mask, n)
         return self.decoder(self.final_norm(x, c)[:, 1:])
 
-    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None, extra=None):
+    def velocity(self, noisy, k, context, state, context_mask=None, inv_context=None, inv_mask=None, extra=None,
+                 context_repeats: int = 1):
         """Velocity field v_theta(a^k, k, z, s) (Eq. flow_loss / velocity_equivariance): (B, H, A).
         ``extra`` ``(B, extra_rep.dim)``: observation features of rep ``extra_rep`` (if built with one),
-        encoded equivariantly into the state token."""
+        encoded equivariantly into the state token.  ``context_repeats`` = n: ``noisy``, ``k``,
+        ``state`` and ``extra`` have ``B*n`` rows, the context (and its masks) ``B``, row ``b*n + j``
+        reading context ``b`` -- the same as repeating every context row n times
+        (``repeat_interleave(n, 0)``), with the context normalised and projected once per row."""
         if self.context == "equivariant" and inv_context is not None and self.inv_lift is not None:
             ctx, mask = self._prepare_parts(context, context_mask, inv_context, inv_mask)
         else:
             ctx, mask = self.prepare_context(context, context_mask, inv_context, inv_mask)
-        return self.velocity_prepared(noisy, k, ctx, mask, state, extra)
+        return self.velocity_prepared(noisy, k, ctx, mask, state, extra, context_repeats)
 
     forward = velocity

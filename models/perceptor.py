@@ -202,21 +202,25 @@ class EquivariantAdapter(nn.Module):
         return (x * m).sum(1) / m.sum(1).clamp_min(1.0)
 
     def forward(self, z_eq, z_ctx, lang, valid):
+        # The gates' linear maps of a concatenation [per-observation summary; per-token input] are
+        # split into the two column blocks of their weights, the summary's part computed once per
+        # observation (B rows) and broadcast over the tokens; alpha (x) 1_G is a broadcast over
+        # the group axis of (B, N, C, u) views.  The same function as the Eqs. in the docstring.
         B, N, _ = z_eq.shape
+        C, u, Dc = self.fields, self.u, self.ctx_dim
         s_lang = self._masked_mean(z_ctx, lang & valid)
         s_vis = self._masked_mean(z_ctx, ~lang & valid)
         zbar = self.pool(z_eq)  # (B, N, C)
-        alpha = torch.sigmoid(self.W_gate(torch.cat([s_lang[:, None].expand(B, N, -1),
-                                                     s_vis[:, None].expand(B, N, -1), zbar], -1)))
-        alpha = alpha.repeat_interleave(self.u, dim=-1)  # alpha (x) 1_G, field-major layout
+        Wa = self.W_gate.weight  # (C, 2 Dc + C): columns [s_lang | s_vis | zbar]
+        g_obs = F.linear(torch.cat([s_lang, s_vis], -1), Wa[:, :2 * Dc], self.W_gate.bias)  # (B, C)
+        alpha = torch.sigmoid(F.linear(zbar, Wa[:, 2 * Dc:]) + g_obs[:, None])[..., None]  # (B, N, C, 1)
         s_inv = (s_lang + s_vis) / 2
-        sem = self.W_s(s_inv)[:, None]  # (B, 1, C*u), constant over G
-        z_eq_out = alpha * sem + (1 - alpha) * self.W_g(z_eq)
+        sem = self.W_s(s_inv).view(B, 1, C, u)  # constant over G
+        z_eq_out = (alpha * sem + (1 - alpha) * self.W_g(z_eq).unflatten(-1, (C, u))).flatten(-2)  # (B, N, C*u)
         s_eq = self.pool(z_eq_out).mean(1)  # mean over N and G: (B, C)
-        M = z_ctx.shape[1]
-        se = s_eq[:, None].expand(B, M, -1)
-        beta = torch.sigmoid(self.W_gate_inv(torch.cat([z_ctx, se], -1)))
-        z_inv_out = beta * self.W_tok(z_ctx) + (1 - beta) * self.W_ctx(se)
+        Wb = self.W_gate_inv.weight  # (inv_dim, Dc + C): columns [z_ctx_i | s_eq]
+        beta = torch.sigmoid(F.linear(z_ctx, Wb[:, :Dc], self.W_gate_inv.bias) + F.linear(s_eq, Wb[:, Dc:])[:, None])
+        z_inv_out = beta * self.W_tok(z_ctx) + (1 - beta) * self.W_ctx(s_eq)[:, None]
         return z_eq_out, z_inv_out
 
 
@@ -362,4 +366,4 @@ class GroundedTokenGate(nn.Module):
             raise ValueError(f"GroundedTokenGate expects eq (B, N, {self.fields}x{self.u}) and grounded (B, N, Dc) "
                              f"with the same (B, N), got {tuple(eq.shape)} and {tuple(grounded.shape)}")
         gate = 2 * torch.sigmoid(self.W(grounded))  # (B, N, C)
-        return eq * gate.repeat_interleave(self.u, dim=-1)
+        return (eq.unflatten(-1, (self.fields, self.u)) * gate[..., None]).flatten(-2)  # gate (x) 1_G, broadcast

@@ -309,6 +309,16 @@ def _encoded_instruction(instruction, B: int, max_len: int):
     return ids, mask
 
 
+def _all_finite(t: torch.Tensor) -> bool:
+    """``bool(torch.isfinite(t).all())`` for a float tensor, from one min/max pass (NaN propagates
+    through both, +-inf shows in one): many times faster on the (B, N, D*u) frame-averaged features
+    checked every training step."""
+    if t.numel() == 0 or not t.is_floating_point():
+        return True
+    lo, hi = torch.aminmax(t)
+    return bool(torch.isfinite(lo) & torch.isfinite(hi))
+
+
 def _tensor(x, name, dtype=torch.float32):
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(np.asarray(x))
@@ -480,7 +490,7 @@ class Policy(nn.Module):
             t = f[k]
             if not isinstance(t, torch.Tensor) or t.ndim != 3 or t.shape[0] != B:
                 raise ValueError(f"feature {k!r} must be a (B={B}, tokens, dim) tensor, got {tuple(getattr(t, 'shape', ()))}")
-            if _eager() and not torch.isfinite(t).all():
+            if _eager() and not _all_finite(t):
                 raise ValueError(f"feature {k!r} contains NaN or inf")
         if self.variant == "equivla":
             z = f["z_eq"]
@@ -630,13 +640,21 @@ class Policy(nn.Module):
         an = self.yaw_to_head(self.action_norm.normalize(a), s_raw)
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         axis = self._axis_loss(kp, batch.get("focus_axis"), an.device)
+        # the EquiActor reads the B contexts once for the n samples of each (context_repeats);
+        # the baseline DiT gets every context row repeated
+        shared = isinstance(self.actor, EquiActor)
         if n > 1:  # sample j of observation b sits at row b * n + j
             rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
-            ctx, cmask, inv, imask, extra, s, an = map(rep, (ctx, cmask, inv, imask, extra, s, an))
+            extra, s, an = map(rep, (extra, s, an))
+            if not shared:
+                ctx, cmask, inv, imask = map(rep, (ctx, cmask, inv, imask))
         eps = torch.randn_like(an)
         k = self.sample_flow_time(B * n, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
-        v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra)
+        if shared:
+            v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra, context_repeats=n)
+        else:
+            v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra)
         loss = self._flow_error(v, an, eps, batch.get("action_pad"), n)
         info = {"loss": float(loss.detach())}
         if aux is not None:
