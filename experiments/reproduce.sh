@@ -154,6 +154,9 @@ tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq 
   for s in 0 1; do
     [ -d runs/all-grounded-axis-hint-s$s/policy ] && result "$R/success-all-grounded-axis-hint-s$s-validation.json" \
       success --run runs/all-grounded-axis-hint-s$s --episodes 50 --workers 1 --seed-base 900000
+    # re-planning every 4 executed actions instead of the trained 8 (an inference setting)
+    [ -d runs/all-grounded-axis-hint-s$s/policy ] && result "$R/success-all-grounded-axis-hint-s$s-validation-n4.json" \
+      success --run runs/all-grounded-axis-hint-s$s --episodes 50 --workers 1 --seed-base 900000 --n-action-steps 4
     result "$R/equivariance-all-s$s.json" equivariance --run runs/all-baseline-axis-hint-s$s \
       --run runs/all-equiactor-axis-hint-s$s --run runs/all-grounded-axis-hint-s$s --observations 32 \
       --plot "$R/equivariance_polar_all_s$s.png"

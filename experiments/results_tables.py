@@ -160,7 +160,7 @@ def _table_rotation50(d: Path) -> None:
     rows = [(s, load(d, f"rotation50-narrow-grounded{'' if s == 0 else '-s1'}.json")) for s in (0, 1)]
     if not any(j for _, j in rows):
         return
-    print("\n### 2b. Rotation generalisation of the grounded EquiVLA, 50 episodes per angle (Wilson 95% CI)\n")
+    print("\n### 2b. Rotation generalisation of the grounded EquiVLA (trained narrow), 50 episodes per angle\n")
     angles = None
     for s, j in rows:
         if not j:
@@ -206,7 +206,32 @@ def _table_place(d: Path) -> None:
 ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (absolute control, 50 recovery demos "
                                         "per task, long-axis readout + yaw hints)"),
                  ("equiactor-axis-hint", "baseline + EquiActor, current recipe"),
-                 ("grounded-axis-hint", "EquiVLA, grounded perception, current recipe"))
+                 ("grounded-axis-hint", "EquiVLA, grounded perception, current recipe"),
+                 ("grounded-axis-hint-yrel", "EquiVLA, current recipe + the yaw as a turn from the gripper's "
+                                             "(`--yaw-relative`; not adopted: worse on the validation scenes)"))
+# the same policies on the validation scenes (900,000+), where the recipe's choices are made:
+# result-file suffix after the run name -> what differs
+VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recipe"),
+                   ("grounded-axis-hint-yrel", "-validation", "the same + `--yaw-relative`"),
+                   ("grounded-axis-hint", "-validation-n4", "the current recipe, re-planning every 4 steps "
+                                                            "(`eval.py --n-action-steps 4`; trained with 8)"))
+
+
+def _table_all_tasks_validation(d: Path, tasks: tuple) -> None:
+    """Table 1b, validation scenes: the four-task EquiVLA's recipe choices, both seeds."""
+    rows = [(v, suf, name) for v, suf, name in VALIDATION_RUNS
+            if any(load(d, f"success-all-{v}-s{i}{suf}.json") for i in (0, 1))]
+    if not rows:
+        return
+    print("\nThe same on the validation scenes (900,000+; `eval.py success --seed-base 900000`), where "
+          "the recipe's choices are made (50 episodes per task and seed, the two seeds pooled):\n")
+    print("| method | " + " | ".join(f"`{t}`" for t in tasks) + " | all tasks | all tasks, s0 | all tasks, s1 |")
+    print("|---|" + "---|" * (len(tasks) + 3))
+    for v, suf, name in rows:
+        runs = [f"all-{v}-s{i}{suf}" for i in (0, 1)]
+        cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
+        print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
+              + " | ".join(cell(success_of(d, r)) for r in runs) + " |")
 
 
 def _table_all_tasks(d: Path, tasks: tuple) -> None:
@@ -227,6 +252,8 @@ def _table_all_tasks(d: Path, tasks: tuple) -> None:
         cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
         print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
               + " | ".join(cell(success_of(d, r)) for r in runs) + f" | {train_time(runs[0])}, {train_time(runs[1])} |")
+
+    _table_all_tasks_validation(d, tasks)
 
     print("\nFocus loss / flow loss at the end of training (means of the last 10 logged values, "
           "`metrics.jsonl`):\n")
