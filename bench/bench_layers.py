@@ -29,8 +29,9 @@ the escnn status (timed side by side when ``import escnn`` works, else skipped);
 final ``summary`` line saying, for each target -- training step <= 1.2x dense,
 inference <= 1.05x dense (attention: against the faster of ``dense`` and
 ``torch_mha``) -- in how many cases it is met and which cases miss it, and where the
-Fourier path beats the dense-expanded one.  Timings on a machine busy with other work
-are not meaningful (small multi-threaded ops suffer most): run it on idle cores.
+Fourier path beats the dense-expanded one.  Wall-clock timings on a machine busy with
+other work are not meaningful (small multi-threaded ops suffer most): run it on idle
+cores, or time CPU time with ``--threads 1 --clock thread``.
 
     python3 -m bench.bench_layers                  # full grid, 2 threads (a few minutes)
     python3 -m bench.bench_layers --quick          # tiny smoke run (well under a minute)
@@ -151,18 +152,25 @@ def make_step(module, mode, x, g, bf16=False):
     return step
 
 
+CLOCKS = {"wall": time.perf_counter, "thread": time.thread_time}
+
+
 def interleaved(steps, args):
-    """Median ms per call of each step, timed round by round (rotating the order)."""
+    """Median ms per call of each step, timed round by round (rotating the order), on the
+    clock ``args.clock`` (``"wall"``: ``time.perf_counter``; ``"thread"``: the CPU time of
+    this thread, ``time.thread_time``, which with one torch thread is the whole work of a
+    step and does not count time the step spent preempted by other processes)."""
+    clock = CLOCKS[getattr(args, "clock", "wall")]
     names = list(steps)
     t1 = {}
     for n in names:  # warm-up, and a first estimate of the cost of one call
-        t = time.perf_counter()
+        t = clock()
         steps[n]()
-        t1[n] = time.perf_counter() - t
+        t1[n] = clock() - t
         if t1[n] < args.budget / 3:  # cheap: estimate again without first-call costs
-            t = time.perf_counter()
+            t = clock()
             steps[n]()
-            t1[n] = time.perf_counter() - t
+            t1[n] = clock() - t
     inner = max(1, int(args.sample_ms / 1e3 / max(max(t1.values()), 1e-6)))
     round_cost = inner * sum(t1.values())
     rounds = max(args.min_rounds, min(args.rounds, int(args.budget / max(round_cost, 1e-9))))
@@ -170,10 +178,10 @@ def interleaved(steps, args):
     for r in range(rounds):
         for n in names[r % len(names):] + names[:r % len(names)]:
             f = steps[n]
-            t = time.perf_counter()
+            t = clock()
             for _ in range(inner):
                 f()
-            times[n].append((time.perf_counter() - t) / inner)
+            times[n].append((clock() - t) / inner)
     return {n: statistics.median(v) * 1e3 for n, v in times.items()}, rounds, inner
 
 
@@ -360,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sample-ms", type=float, default=None,
                     help="calls are repeated to fill about this many ms per sample (default 10; --quick 2)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
+                    help="wall: elapsed time (default; needs idle cores); thread: CPU time of the timing thread "
+                         "(needs --threads 1; robust on a machine busy with other jobs)")
     ap.add_argument("--bf16-orders", default="8", help="orders also timed under bf16 autocast ('' for none)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile'd dense and equivariant sides")
     ap.add_argument("--construct-width", type=int, default=1536)
@@ -390,6 +401,8 @@ def _resolve_args(ap: argparse.ArgumentParser, args) -> None:
     for s in args.modes:
         if s not in MODES:
             ap.error(f"unknown mode {s!r}; choose from {MODES}")
+    if args.clock == "thread" and args.threads != 1:
+        ap.error("--clock thread measures one thread's CPU time: use it with --threads 1")
 
 
 def _emitter(sink):

@@ -166,6 +166,28 @@ def _circulant_tables(ci: int, u: int, device):
     return _circulant_tables_cached(ci, u, device)
 
 
+def _repeat_index_impl(n: int, u: int, device) -> torch.Tensor:
+    return torch.arange(n * u, device=device) // u  # [0]*u + [1]*u + ...
+
+
+@lru_cache(maxsize=128)
+def _repeat_index_cached(n: int, u: int, device):
+    with torch.inference_mode(False):  # see _circulant_tables_cached
+        return _repeat_index_impl(n, u, device)
+
+
+def _repeat_fields(v: torch.Tensor, u: int) -> torch.Tensor:
+    """``(n,)`` -> ``(n*u,)``, each entry repeated u times (one value per regular field
+    broadcast over its u group entries, the layout ``(..., n, u)`` flattened): the same
+    values as ``v.repeat_interleave(u)``, as one ``index_select`` -- a single autograd node
+    (``repeat_interleave`` records four), which matters for the per-call cost of small
+    layers in training."""
+    n = v.shape[0]
+    if torch.compiler.is_compiling():
+        return torch.index_select(v, 0, _repeat_index_impl(n, u, v.device))
+    return torch.index_select(v, 0, _repeat_index_cached(n, u, v.device))
+
+
 class _CirculantExpand(torch.autograd.Function):
     """w (C_out, C_in, u) -> W (C_out*u, C_in*u) with the gather/sum backward above
     (at dense width 1536 the scatter-add backward autograd derives for ``torch.take`` /
@@ -199,7 +221,7 @@ def circulant_expand(w: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"circulant_expand expects w of shape (C_out, C_in, u), got {tuple(getattr(w, 'shape', ()))}")
     co, ci, u = w.shape
     if (w.numel() * u < _CUSTOM_BACKWARD_MIN or torch.compiler.is_compiling()
-            or not (w.requires_grad and torch.is_grad_enabled())):
+            or not (w.requires_grad and torch.is_grad_enabled()) or torch._C._are_functorch_transforms_active()):
         # plain op: traceable, autograd derives its (scatter-add) backward; below the
         # threshold that is cheaper than the Python-level autograd.Function call
         fwd, _ = _circulant_tables(ci, u, w.device)
@@ -526,6 +548,7 @@ class EquivariantLinear(RepModule):
             allowed = PATHS if self.circulant else ("auto", "dense")
             raise ValueError(f"path must be one of {allowed} for {self.in_rep} -> {self.out_rep}, got {value!r}")
         self.__dict__["_path"] = value
+        self.__dict__.pop("_dense_only", None)  # re-derived on the next call (see forward)
 
     # -- dtype / device of the constant buffers -------------------------------------------
     def _exact_buffer(self, name: str) -> np.ndarray:
@@ -600,7 +623,7 @@ class EquivariantLinear(RepModule):
         if self.bias is None:
             return None
         if self._bias_repeat:
-            return self.bias.repeat_interleave(self.u)
+            return _repeat_fields(self.bias, self.u)
         return self.bias @ self._bias_basis.to(self.bias.dtype)  # 0/1 entries: exact in any dtype
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -611,9 +634,34 @@ class EquivariantLinear(RepModule):
                 f"i.e. (..., {self.in_features}), got "
                 f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}"
             )
+        d = self.__dict__
+        dense_only = d.get("_dense_only")
+        if dense_only is None:  # first call, or the path was changed
+            path = self.path
+            dense_only = d["_dense_only"] = self.circulant and (
+                path == "dense" or (path == "auto" and not self._auto_fourier))
+        if dense_only:  # a regular -> regular layer that runs the dense path whatever the call
+            return self._circulant_dense(x)
         if self.path != "dense" and self._use_fourier(x):
             return _fourier_apply(x, *self._weights("fourier"), self.u)
         return F.linear(x, *self._weights())
+
+    def _circulant_dense(self, x: torch.Tensor) -> torch.Tensor:
+        """The dense path of a regular -> regular layer, ``x`` ``(..., C_in*u)`` ->
+        ``(..., C_out*u)``, with as little per-call work as possible: it is what small
+        layers spend their time on.  In training (a parameter needs its gradient) the
+        weight is one ``index_select`` of ``weight`` (:func:`circulant_expand`) and the bias
+        one ``index_select`` of ``bias`` (:func:`_repeat_fields`), three autograd nodes in
+        all besides ``F.linear``; otherwise the memo (:func:`_memoised`).  Parametrized or
+        pruned parameters, torch.compile and functorch transforms take the general path."""
+        params = self._parameters
+        if "weight" not in params or "bias" not in params or torch.compiler.is_compiling():
+            return F.linear(x, *self._weights())
+        w, b = params["weight"], params["bias"]
+        if torch.is_grad_enabled() and (w.requires_grad or (b is not None and b.requires_grad)):
+            self.__dict__["_cache"] = None  # as _memoised: no stale memo kept while training
+            return F.linear(x, circulant_expand(w), None if b is None else _repeat_fields(b, self.u))
+        return F.linear(x, *_memoised(self, "dense", (w, b), self._dense_weights))
 
     def _use_fourier(self, x: torch.Tensor) -> bool:
         """Whether this call runs on the Fourier path (``path`` is not ``"dense"``)."""
@@ -695,12 +743,14 @@ def _memoised(owner: nn.Module, tag, tensors, build):
     ``build`` must be a deterministic function of the values of ``tensors`` (parameters
     and constant buffers; None entries are skipped).  One slot per ``tag`` (e.g. the
     dense and the Fourier weights, so alternating paths -- autocast on and off -- do not
-    rebuild).  A memo is reused only if every tensor has the same dtype, device and shape
-    and is ``torch.equal`` to a snapshot (a copy) taken when the memo was built -- so it
-    is correct however a parameter was changed: optimizer steps, ``load_state_dict``,
-    ``p.copy_``, ``p.data.mul_`` (the EMA idiom, which bypasses the version counter),
-    writes through ``numpy()`` aliases, ``.to()``.  Comparing costs one read of the
-    parameters, a fraction 1/u of building the expanded weight.
+    rebuild).  A memo is reused only if every tensor has the same dtype (and, being on the
+    CPU, device) and is ``torch.equal`` to a snapshot (a copy) taken when the memo was
+    built -- equal values imply equal shapes -- so it is correct however a parameter was
+    changed: optimizer steps, ``load_state_dict``, ``p.copy_``, ``p.data.mul_`` (the EMA
+    idiom, which bypasses the version counter, so a memo keyed on ``p._version`` would go
+    stale), writes through ``numpy()`` aliases, ``.to()``.  Comparing costs one read of
+    the parameters, a fraction 1/u of building the expanded weight, and about a
+    microsecond per tensor of fixed cost.
 
     Not memoised (rebuilt every call, so trivially correct): under autograd (the memo
     is dropped to free memory), under torch.compile / export and functorch transforms,
@@ -708,25 +758,49 @@ def _memoised(owner: nn.Module, tag, tensors, build):
     device on every call, which costs more than rebuilding asynchronously).  The memo is
     built outside inference mode, with autocast disabled (full precision: autocast casts
     at the use site), so it can later serve a call that tracks gradients of the input."""
+    cache = owner.__dict__.get("_cache")
+    if cache is not None:
+        hit = cache.get(tag)
+        if hit is not None and _memo_valid(hit[0], tensors):
+            return hit[1]
     tensors = [t for t in tensors if t is not None]
+    if torch.is_grad_enabled():
+        for t in tensors:
+            if t.requires_grad:
+                owner.__dict__["_cache"] = None
+                return build()
     if not _can_memoise(tensors):
-        if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
-            owner.__dict__["_cache"] = None
-            return build()
         with _no_autocast(tensors):
             return build()
-    key = tuple((t.dtype, t.device, t.shape) for t in tensors)
-    cache = owner.__dict__.get("_cache")
     if cache is None:
         cache = owner.__dict__["_cache"] = {}
-    hit = cache.get(tag)
-    if hit is not None and hit[0] == key and all(torch.equal(t, s) for t, s in zip(tensors, hit[1])):
-        return hit[2]
     with torch.inference_mode(False), torch.no_grad(), _no_autocast(tensors):
         snapshot = tuple(t.detach().clone() for t in tensors)
         value = build()
-    cache[tag] = (key, snapshot, value)
+    cache[tag] = (snapshot, value)
     return value
+
+
+def _memo_valid(snapshot: tuple, tensors) -> bool:
+    """Whether a memo built from ``snapshot`` (copies of the non-None ``tensors`` then)
+    may serve a call with ``tensors`` now: the conditions of :func:`_can_memoise`, and each
+    tensor of the snapshot's dtype and ``torch.equal`` to it.  Written for the per-call
+    cost (it runs on every memoised call): no lists, no device objects."""
+    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
+        return False
+    grad = torch.is_grad_enabled()
+    n = 0
+    for t in tensors:
+        if t is None:
+            continue
+        if n == len(snapshot):
+            return False
+        s = snapshot[n]
+        n += 1
+        if (type(t) not in _PLAIN or not t.is_cpu or (grad and t.requires_grad) or t.dtype != s.dtype
+                or not torch.equal(t, s)):
+            return False
+    return n == len(snapshot)
 
 
 def _device_type(params) -> str:

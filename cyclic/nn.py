@@ -65,7 +65,8 @@ from torch import nn
 
 from ._fields import RepModule, regular_fields, trivial_dim
 from .group import check_int, check_order
-from .linear import EquivariantLinear, RegularLinear, _fourier_apply, _fourier_weights, _memoised, circulant_expand
+from .linear import (EquivariantLinear, RegularLinear, _fourier_apply, _fourier_weights, _memoised, _repeat_fields,
+                     circulant_expand)
 from .reps import Rep
 
 __all__ = [
@@ -226,18 +227,17 @@ class RegularLayerNorm(RepModule):
         if w is None:
             return F.layer_norm(x, self._shape, eps=self.eps)
         # per-field affine = per-entry affine with each field's value repeated u times,
-        # so the fused kernel does normalisation and affine in one pass
+        # so the fused kernel does normalisation and affine in one pass, as nn.LayerNorm
         if torch.is_grad_enabled() and (w.requires_grad or b.requires_grad):
-            # training: normalise over (fields, u) with the affine parameters expanded as
-            # views (no copy; their gradient is the sum over the group axis)
-            C, u = self.fields, self.u
-            y = F.layer_norm(x.unflatten(-1, (C, u)), (C, u), w[:, None].expand(C, u), b[:, None].expand(C, u), self.eps)
-            return y.flatten(-2)
+            # training: each parameter expanded by one index_select (one autograd node
+            # each; the gradient is summed back over the group axis by its backward)
+            return F.layer_norm(x, self._shape, _repeat_fields(w, self.u), _repeat_fields(b, self.u), self.eps)
         w, b = _memoised(self, "affine", (w, b), self._affine)
         return F.layer_norm(x, self._shape, w, b, self.eps)
 
     def _affine(self):
-        return self.weight.repeat_interleave(self.u), self.bias.repeat_interleave(self.u)
+        """The per-entry affine ``(fields*u,)`` weight and bias (each field's value repeated u times)."""
+        return _repeat_fields(self.weight, self.u), _repeat_fields(self.bias, self.u)
 
     @classmethod
     def from_rep(cls, rep: Rep, *, eps: float = 1e-5, affine: bool = True) -> "RegularLayerNorm":
@@ -524,7 +524,7 @@ class RegularMultiheadAttention(RepModule):
 
         def dense():
             w, b = cat()
-            return circulant_expand(w), b.repeat_interleave(self.u)
+            return circulant_expand(w), _repeat_fields(b, self.u)
         return F.linear(x, *_memoised(self, "dense", params, dense))
 
 
