@@ -12,7 +12,8 @@ copied into the old one, so the state_dict keys must match), and both sides firs
 step on the same batch and torch seed: the JSON line ``check`` gives the largest loss and
 gradient differences (float round-off only).  Then one optimiser step per policy (forward
 with ``noise_samples`` draws, backward, AdamW; cached ``encode_frames`` features, batch 64),
-round-robin over all policies for ``--rounds`` rounds; medians.  Configurations: ``default``
+round-robin over all policies for ``--rounds`` rounds; medians (``--clock cpu``: CPU seconds of
+the process, for a machine whose cores other jobs take).  Configurations: ``default``
 (train.py's defaults: EquiVLA C_8, grounding="fused", absolute control) and ``recipe`` (the
 four-task recipe: also axis_aux, axis_hint, yaw_relative); EquiActor and the baseline with
 the same options.  JSON lines: ``check``, ``train`` (s per step per side, new/old), and
@@ -114,14 +115,15 @@ def compare(pn, po, batch, n):
             "grad_max_diff_over_max_grad": rel}
 
 
-def interleave(fns: dict, rounds: int, warmup: int = 1) -> dict:
+def interleave(fns: dict, rounds: int, warmup: int = 1, clock=time.perf_counter) -> dict:
+    """Median ``clock`` seconds per call of each fn, called round-robin."""
     times = {k: [] for k in fns}
     for r in range(warmup + rounds):
         for k, fn in fns.items():
-            t = time.perf_counter()
+            t = clock()
             fn()
             if r >= warmup:
-                times[k].append(time.perf_counter() - t)
+                times[k].append(clock() - t)
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -139,6 +141,9 @@ def main(argv=None):
     ap.add_argument("--old-variants", nargs="+", default=["equivla", "equiactor", "baseline"],
                     choices=["equivla", "equiactor", "baseline"], help="variants also built, checked and timed "
                     "on the old side (the summary's EquiVLA new/old needs equivla)")
+    ap.add_argument("--clock", default="wall", choices=["wall", "cpu"],
+                    help="wall: time.perf_counter; cpu: time.process_time, the CPU seconds of this process (with "
+                         "--threads 1 the step's compute, unaffected by other jobs taking the cores)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 rounds, batch 8")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -169,9 +174,10 @@ def main(argv=None):
         loss.backward()
         opt.step()
 
-    med = interleave({k: (lambda r=r: step(*r)) for k, r in runs.items()}, a.rounds)
-    summary = {"bench": "summary", "threads": a.threads, "rounds": a.rounds, "batch": a.batch, "noise_samples": n,
-               "order": u}
+    clock = time.process_time if a.clock == "cpu" else time.perf_counter
+    med = interleave({k: (lambda r=r: step(*r)) for k, r in runs.items()}, a.rounds, clock=clock)
+    summary = {"bench": "summary", "clock": a.clock, "threads": a.threads, "rounds": a.rounds, "batch": a.batch,
+               "noise_samples": n, "order": u}
     for recipe in a.recipes:
         for variant in ("equivla", "equiactor", "baseline"):
             sn, so = med[(recipe, variant, "new")], med.get((recipe, variant, "old"))
