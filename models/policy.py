@@ -343,6 +343,13 @@ def _cmul(a: torch.Tensor, b: torch.Tensor, conj_b: bool = False) -> torch.Tenso
     return torch.stack([a[..., 0] * bx - a[..., 1] * by, a[..., 0] * by + a[..., 1] * bx], -1)
 
 
+def _gripper_yaw(state_raw: torch.Tensor) -> torch.Tensor:
+    """``(B, 2)``: the gripper's unit ``(cos, sin)`` yaw (rho_1), ``state_raw[:, 3:5]`` of a raw
+    state ``(B, >= 5)`` (``sim.STATE_REP``), renormalised."""
+    c = state_raw[:, 3:5]
+    return c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+
+
 def yaw_hints(axes: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
     """The gripper yaws two predicted long axes imply (``axis_hint``, beyond the paper).
 
@@ -366,8 +373,7 @@ def yaw_hints(axes: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
                          f"{tuple(state_raw.shape)}")
     with torch.no_grad():
         a_obj, a_dest = axes[:, 0:2].detach(), axes[:, 2:4].detach()
-        c = state_raw[:, 3:5].detach()
-        c = c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        c = _gripper_yaw(state_raw.detach())
         d_g = _half_turn(_cmul(a_obj, _cmul(c, c), conj_b=True))
         d_p = _half_turn(_cmul(a_dest, a_obj, conj_b=True))
         return torch.cat([_cmul(c, d_g), _cmul(c, d_p), d_g, d_p], -1)
@@ -389,7 +395,7 @@ class Policy(nn.Module):
         self.action_norm = Normalizer(self.action_rep, self.u)
         # what the action head predicts: the action, or with yaw_relative its yaw as the
         # (invariant) turn from the gripper's yaw (yaw_to_head)
-        self.head_action_rep = YAW_RELATIVE_REP if c.yaw_relative else c.action_rep
+        self.head_action_rep = Rep(YAW_RELATIVE_REP if c.yaw_relative else c.action_rep, self.u)
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
         K, n = int(c.keypoints), backbone.grid
@@ -413,14 +419,14 @@ class Policy(nn.Module):
             self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n) if K else None
             self.token_gate = GroundedTokenGate(Dc, c.fields, self.u) if c.grounding == "fused" else None
             self.ground_keypoints = SpatialKeypoints(Dc, K, n) if (K and c.grounding == "fused") else None
-            self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=self.head_action_rep,
+            self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=str(self.head_action_rep),
                                    context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim,
                                    extra_rep=head_extra, **common)
         else:
             self.psi = ResidualMLP(D, Dc)
             self.keypoint_head = SpatialKeypoints(Dc, K, n) if K else None
             if c.variant == "equiactor":
-                self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=self.head_action_rep,
+                self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=str(self.head_action_rep),
                                        context="invariant", ctx_dim=Dc, extra_rep=head_extra, **common)
             else:
                 self.actor = BaselineDiT(width=c.fields * self.u, state_dim=self.state_dim, action_dim=self.action_dim,
@@ -651,10 +657,7 @@ class Policy(nn.Module):
         eps = torch.randn_like(an)
         k = self.sample_flow_time(B * n, device=an.device)
         ak = (1 - k)[:, None, None] * eps + k[:, None, None] * an
-        if shared:
-            v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra, context_repeats=n)
-        else:
-            v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra)
+        v = self.actor.velocity(ak, k, ctx, s, cmask, inv, imask, extra, **({"context_repeats": n} if shared else {}))
         loss = self._flow_error(v, an, eps, batch.get("action_pad"), n)
         info = {"loss": float(loss.detach())}
         if aux is not None:
@@ -744,11 +747,6 @@ class Policy(nn.Module):
             clear_context_memos(self.actor)
         return self.action_norm.unnormalize(self.yaw_from_head(x, s))
 
-    def _gripper_yaw(self, state_raw: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, 2)``: the gripper's unit (cos, sin) yaw, ``state_raw[:, 3:5]`` (``sim.STATE_REP``)."""
-        c = state_raw[:, 3:5]
-        return (c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8))[:, None, :]
-
     def yaw_to_head(self, an: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
         """Normalised actions ``(B, H, A)`` -> what the action head predicts (``yaw_relative``;
         identity without it).  Each step's yaw ``y = an[..., 3:5]`` (a unit rho_1 vector, which the
@@ -759,14 +757,14 @@ class Policy(nn.Module):
         exactly equivariant for every theta."""
         if not self.config.yaw_relative:
             return an
-        r = _cmul(an[..., 3:5], self._gripper_yaw(state_raw), conj_b=True)
+        r = _cmul(an[..., 3:5], _gripper_yaw(state_raw)[:, None], conj_b=True)
         return torch.cat([an[..., :3], r, an[..., 5:]], -1)
 
     def yaw_from_head(self, x: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
         """The inverse of :meth:`yaw_to_head`: ``(B, H, A)`` head output -> normalised actions."""
         if not self.config.yaw_relative:
             return x
-        y = _cmul(x[..., 3:5], self._gripper_yaw(state_raw))
+        y = _cmul(x[..., 3:5], _gripper_yaw(state_raw)[:, None])
         return torch.cat([x[..., :3], y, x[..., 5:]], -1)
 
     def reset(self):
@@ -847,7 +845,7 @@ class Policy(nn.Module):
         ``yaw_relative`` makes the yaw entries invariant), so ``predict_action_chunk(g.o,
         rotate_noise(eps, g)) == rotate_actions(predict_action_chunk(o, eps), g)`` for an exactly
         equivariant policy (Prop. flow_equivariance (ii))."""
-        return Rep(self.head_action_rep, self.u).act(g, _tensor(noise, "noise"))
+        return self.head_action_rep.act(g, _tensor(noise, "noise"))
 
     def num_parameters(self) -> dict:
         tr = sum(p.numel() for p in self.parameters() if p.requires_grad)

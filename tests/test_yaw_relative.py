@@ -109,7 +109,7 @@ def test_yaw_relative_policy_saves_and_loads(tmp_path):
     p = _random_weights(_policy(axis_aux=True, axis_hint=True)).eval()
     save_pretrained(p, tmp_path / "pol")
     q = from_pretrained(tmp_path / "pol")
-    assert q.config.yaw_relative and q.head_action_rep == YAW_RELATIVE_REP
+    assert q.config.yaw_relative and str(q.head_action_rep) == YAW_RELATIVE_REP
     obs = _obs(B=2)
     noise = torch.randn(2, *p.chunk_shape)
     torch.testing.assert_close(q.predict_action_chunk(obs, noise=noise), p.predict_action_chunk(obs, noise=noise))
@@ -130,9 +130,8 @@ def test_yaw_relative_trains_and_samples_for_every_variant(variant):
     noise = torch.randn(2, *p.chunk_shape)
     a = p.predict_action_chunk(obs, noise=noise)
     assert a.shape == (2, 4, 6) and torch.isfinite(a).all()
-    # the head's yaw output is turned by the gripper's yaw: the same observation with the
-    # gripper turned by a quarter turn (and nothing else) turns a baseline's yaw head input
-    # only through the state token, but the yaw_from_head map by exactly that quarter turn
+    # the head's yaw output is read in the gripper's frame: the same head output with the
+    # gripper turned by a quarter turn comes out turned by exactly that quarter turn
     s = obs["state"]
     x = torch.randn(2, 4, 6, generator=g)
     turned = s.clone()
