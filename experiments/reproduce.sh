@@ -11,6 +11,7 @@
 #                                              # tasks-a / tasks-b: one) and their focus diagnostic
 #   QUEUE=align bash experiments/reproduce.sh  # only table 1f: single-task `align` runs and their failure modes
 #   QUEUE=tasks-new bash experiments/reproduce.sh  # only table 1b's current-design rows (two queues)
+#   QUEUE=tasks-anchor bash experiments/reproduce.sh  # only table 1b's --yaw-hint-anchor rows (two queues)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -149,6 +150,16 @@ tasks_new_yaw() {  # tasks_new_yaw SEED...: the new EquiVLA with the yaw as a tu
     result "$R/success-all-grounded-axis-hint-yrel-s$s.json" success --run $r --episodes 50 --workers 1
   done
 }
+tasks_new_anchor() {  # tasks_new_anchor SEED...: the new EquiVLA with the yaw as a turn from the axis hint's (--yaw-hint-anchor)
+  local s r
+  for s in "$@"; do
+    r=runs/all-grounded-axis-hint-anchor-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE --yaw-hint-anchor || return 1
+    result "$R/success-all-grounded-axis-hint-anchor-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+      --seed-base 900000
+    result "$R/success-all-grounded-axis-hint-anchor-s$s.json" success --run $r --episodes 50 --workers 1
+  done
+}
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
@@ -252,13 +263,14 @@ case "${QUEUE:-all}" in
   abs-b) place_setup; abs_b ;;
   tasks) tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
   tasks-a) tasks_setup; tasks_a; tasks_analyses ;;
+  tasks-anchor) tasks_new_anchor 0 & tasks_new_anchor 1 & wait ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
     { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -78,6 +78,10 @@ HINT_REP = "2xR1 + 4x0"  # axis_hint: grasp and place gripper yaws (cos, sin), t
 # yaw_relative: the absolute action [x, y, z, cos, sin, width] with its yaw as the turn from the
 # gripper's yaw (invariant), as the action head predicts it (Policy.yaw_to_head)
 YAW_RELATIVE_REP = "1xR1 + 1x0 + 2x0 + 1x0"
+# yaw_hint_anchor: the finger width (state[5], metres; invariant) strictly between these means
+# the gripper holds something (a bar ~0.02, a block ~0.045-0.05; open 0.08, closed on nothing 0;
+# tests/test_yaw_relative.py checks them against sim's recorded demonstrations)
+HOLD_WIDTH = (0.005, 0.07)
 FOCUS_SCALE = 0.2  # metres: focus_xy targets of the auxiliary head are divided by it (the workspace radius)
 
 
@@ -131,6 +135,11 @@ class PolicyConfig:
     yaw_relative: bool = config_field(False, "absolute control, beyond the paper: the action head predicts each chunk "
                                       "step's yaw as the turn from the gripper's yaw at the observation ((cos, sin), "
                                       "invariant) and the policy turns it back (Policy.yaw_to_head)")
+    yaw_hint_anchor: bool = config_field(False, "absolute control with axis_hint, beyond the paper: the action head "
+                                         "predicts each chunk step's yaw as the turn from the axis hint's target yaw "
+                                         "(the grasp hint while the gripper is open or closed on nothing, the place "
+                                         "hint while it holds something: models.policy.HOLD_WIDTH), so following "
+                                         "the hint is the head's zero (Policy.yaw_anchor)")
     grounding: str = config_field("", "EquiVLA's language grounding: none (the paper's perception) | fused (beyond "
                                   "the paper: the fusion sees the aligned frame-averaged tokens; a per-token language "
                                   "gate and keypoints of its rows; models.policy docstring) | '' = fused for equivla, "
@@ -169,10 +178,15 @@ class PolicyConfig:
             raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
         if self.axis_hint and not self.axis_aux:
             raise ValueError("axis_hint needs axis_aux (it is computed from the predicted axes)")
-        if self.yaw_relative and (self.control != "absolute" or self.action_rep != ACTION_REPS["absolute"]):
-            raise ValueError(f"yaw_relative needs control='absolute' with its action rep {ACTION_REPS['absolute']!r} "
-                             f"(the yaw (cos, sin) at action[3:5]), got control={self.control!r}, "
-                             f"action_rep={self.action_rep!r}")
+        for name in ("yaw_relative", "yaw_hint_anchor"):
+            if getattr(self, name) and (self.control != "absolute" or self.action_rep != ACTION_REPS["absolute"]):
+                raise ValueError(f"{name} needs control='absolute' with its action rep {ACTION_REPS['absolute']!r} "
+                                 f"(the yaw (cos, sin) at action[3:5]), got control={self.control!r}, "
+                                 f"action_rep={self.action_rep!r}")
+        if self.yaw_hint_anchor and self.yaw_relative:
+            raise ValueError("yaw_hint_anchor and yaw_relative are two anchors of the head's yaw: choose one")
+        if self.yaw_hint_anchor and not self.axis_hint:
+            raise ValueError("yaw_hint_anchor needs axis_hint (its anchor is the hints' target yaw)")
         if self.axis_aux and self.variant == "equivla" and self.grounding != "fused":
             raise ValueError("axis_aux on EquiVLA needs grounding='fused' (its invariant keypoint attention)")
 
@@ -218,7 +232,7 @@ POLICY_RULES = {
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
     "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
-    "yaw_relative": ("bool", None),
+    "yaw_relative": ("bool", None), "yaw_hint_anchor": ("bool", None),
     "reassignment": ("choice", SCHEMES), "grounding": ("choice", ("",) + GROUNDINGS),
 }
 
@@ -393,9 +407,10 @@ class Policy(nn.Module):
         self.state_dim, self.action_dim = self.state_rep.dim, self.action_rep.dim
         self.state_norm = Normalizer(self.state_rep, self.u)
         self.action_norm = Normalizer(self.action_rep, self.u)
-        # what the action head predicts: the action, or with yaw_relative its yaw as the
-        # (invariant) turn from the gripper's yaw (yaw_to_head)
-        self.head_action_rep = Rep(YAW_RELATIVE_REP if c.yaw_relative else c.action_rep, self.u)
+        # what the action head predicts: the action, or with yaw_relative / yaw_hint_anchor its
+        # yaw as the (invariant) turn from an anchor yaw (yaw_anchor, yaw_to_head)
+        self._anchored = bool(c.yaw_relative or c.yaw_hint_anchor)
+        self.head_action_rep = Rep(YAW_RELATIVE_REP if self._anchored else c.action_rep, self.u)
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
         K, n = int(c.keypoints), backbone.grid
@@ -643,7 +658,7 @@ class Policy(nn.Module):
         feats = self._features_from(batch, B)
         ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
         extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
-        an = self.yaw_to_head(self.action_norm.normalize(a), s_raw)
+        an = self.yaw_to_head(self.action_norm.normalize(a), self.yaw_anchor(s_raw, extra))
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         axis = self._axis_loss(kp, batch.get("focus_axis"), an.device)
         # the EquiActor reads the B contexts once for the n samples of each (context_repeats);
@@ -745,26 +760,52 @@ class Policy(nn.Module):
                 x = x + self.actor.velocity_prepared(x, k, ctx, cmask, sn, extra) / K
         finally:
             clear_context_memos(self.actor)
-        return self.action_norm.unnormalize(self.yaw_from_head(x, s))
+        return self.action_norm.unnormalize(self.yaw_from_head(x, self.yaw_anchor(s, extra)))
 
-    def yaw_to_head(self, an: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
-        """Normalised actions ``(B, H, A)`` -> what the action head predicts (``yaw_relative``;
-        identity without it).  Each step's yaw ``y = an[..., 3:5]`` (a unit rho_1 vector, which the
-        normaliser leaves as is) becomes ``r = y conj(c)`` (complex product), ``c`` the gripper's
-        yaw at the observation (``state_raw`` ``(B, >= 5)``, raw units): the turn from the current
-        yaw.  Rotating the scene by theta multiplies ``y`` and ``c`` by e^{i theta}, so ``r`` is
-        invariant (``YAW_RELATIVE_REP``) and :meth:`yaw_from_head` (``y = r c``) rotates back:
-        exactly equivariant for every theta."""
-        if not self.config.yaw_relative:
+    def yaw_anchor(self, state_raw: torch.Tensor, extra=None):
+        """``(B, 2)`` unit rho_1 anchor of the head's yaw, or ``None`` (no anchoring).
+
+        ``state_raw`` ``(B, >= 6)`` raw state (``sim.STATE_REP``: yaw (cos, sin) at ``[3:5]``, finger
+        width at ``[5]``); ``extra`` the :meth:`head_extra` output, whose last 8 entries are the
+        :func:`yaw_hints` ``[c d_g, c d_p, d_g, d_p]`` (``axis_hint``).
+
+        * ``yaw_relative``: the gripper's yaw ``c``;
+        * ``yaw_hint_anchor``: the grasp hint's target ``c d_g`` unless the gripper holds something
+          (``HOLD_WIDTH[0] < width < HOLD_WIDTH[1]``), then the place hint's ``c d_p``.
+
+        Both anchors are rho_1 vectors and the choice between the two hints reads an invariant
+        (the width), so the anchor rotates with the scene: exactly where the hints are."""
+        c = self.config
+        if c.yaw_relative:
+            return _gripper_yaw(state_raw)
+        if not c.yaw_hint_anchor:
+            return None
+        if extra is None or extra.shape[-1] < 8:
+            raise ValueError("yaw_hint_anchor needs the head's extra features with the yaw hints (axis_hint)")
+        w = state_raw[:, 5]
+        holding = ((w > HOLD_WIDTH[0]) & (w < HOLD_WIDTH[1]))[:, None]
+        h = torch.where(holding, extra[:, -6:-4], extra[:, -8:-6]).detach()
+        return h / h.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+
+    def yaw_to_head(self, an: torch.Tensor, anchor) -> torch.Tensor:
+        """Normalised actions ``(B, H, A)`` -> what the action head predicts (identity when
+        ``anchor`` is ``None``).  Each step's yaw ``y = an[..., 3:5]`` (a unit rho_1 vector, which
+        the normaliser leaves as is) becomes ``r = y conj(anchor)`` (complex product), ``anchor``
+        ``(B, 2)`` a unit rho_1 vector (:meth:`yaw_anchor`: the gripper's yaw with ``yaw_relative``,
+        a hint's target yaw with ``yaw_hint_anchor``): the turn from the anchor.  Rotating the
+        scene by theta multiplies ``y`` and the anchor by e^{i theta}, so ``r`` is invariant
+        (``YAW_RELATIVE_REP``) and :meth:`yaw_from_head` (``y = r anchor``) rotates back: exactly
+        equivariant wherever the anchor is."""
+        if anchor is None:
             return an
-        r = _cmul(an[..., 3:5], _gripper_yaw(state_raw)[:, None], conj_b=True)
+        r = _cmul(an[..., 3:5], anchor[:, None], conj_b=True)
         return torch.cat([an[..., :3], r, an[..., 5:]], -1)
 
-    def yaw_from_head(self, x: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
+    def yaw_from_head(self, x: torch.Tensor, anchor) -> torch.Tensor:
         """The inverse of :meth:`yaw_to_head`: ``(B, H, A)`` head output -> normalised actions."""
-        if not self.config.yaw_relative:
+        if anchor is None:
             return x
-        y = _cmul(x[..., 3:5], _gripper_yaw(state_raw)[:, None])
+        y = _cmul(x[..., 3:5], anchor[:, None])
         return torch.cat([x[..., :3], y, x[..., 5:]], -1)
 
     def reset(self):
@@ -798,10 +839,10 @@ class Policy(nn.Module):
         a = _fit_array(actions, "actions", self.action_dim, self.action_rep, (2, 3))
         self.state_norm.fit(s.reshape(-1, self.state_dim))
         self.action_norm.fit(a.reshape(-1, self.action_dim))
-        if self.config.yaw_relative and (bool((self.action_norm.scale[3:5] != 1).any())
-                                         or bool((self.action_norm.offset[3:5] != 0).any())):
-            raise ValueError("fit_normalizer: yaw_relative needs the actions' yaw entries [3:5] to be unit "
-                             "(cos, sin) vectors (the normaliser then leaves them as is); these are not")
+        if self._anchored and (bool((self.action_norm.scale[3:5] != 1).any())
+                               or bool((self.action_norm.offset[3:5] != 0).any())):
+            raise ValueError("fit_normalizer: an anchored yaw (yaw_relative, yaw_hint_anchor) needs the actions' "
+                             "yaw entries [3:5] to be unit (cos, sin) vectors (the normaliser then leaves them as is); these are not")
         return self
 
     # ------------------------------------------------------------------ the rollout protocol (sim.rollout)
@@ -841,10 +882,10 @@ class Policy(nn.Module):
 
     def rotate_noise(self, noise, g: int) -> torch.Tensor:
         """``g`` acting on a flow sampler's initial noise ``(..., H, A)``: by the representation of
-        what the action head predicts (``head_action_rep``; ``rotate_actions`` unless
-        ``yaw_relative`` makes the yaw entries invariant), so ``predict_action_chunk(g.o,
-        rotate_noise(eps, g)) == rotate_actions(predict_action_chunk(o, eps), g)`` for an exactly
-        equivariant policy (Prop. flow_equivariance (ii))."""
+        what the action head predicts (``head_action_rep``; ``rotate_actions`` unless an anchored
+        yaw, ``yaw_relative`` or ``yaw_hint_anchor``, makes the yaw entries invariant), so
+        ``predict_action_chunk(g.o, rotate_noise(eps, g))`` equals
+        ``rotate_actions(predict_action_chunk(o, eps), g)`` for an exactly equivariant policy (Prop. flow_equivariance (ii))."""
         return self.head_action_rep.act(g, _tensor(noise, "noise"))
 
     def num_parameters(self) -> dict:
