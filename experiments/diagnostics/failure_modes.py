@@ -3,9 +3,11 @@
     python3 -m experiments.diagnostics.failure_modes --run runs/align-grounded-s0 --episodes 50 \\
         --seed-base 900000
 
-Runs the episodes ``eval.py success --seed-base S --episodes N`` runs (same scenes, same flow
-noise: :func:`experiments.diagnostics.trace_episode.episode_chunks`) one after another and
-prints one JSON line per episode, then a summary line.  Per episode:
+Runs the episodes ``eval.py success --seed-base S --episodes N`` runs (same scenes, flow noise,
+clipped actions and per-episode success and length:
+:func:`experiments.diagnostics.trace_episode.episode_chunks`, checked by
+``tests/test_diagnostics_replay.py``) one after another and prints one JSON line per episode,
+then a summary line.  Per episode:
 
 * ``grasps``: every closing of the gripper (the commanded grip turns from open to closed):
   the gripper's offset from the object to move (cm, in the gripper's frame: ``along`` the jaws,

@@ -2,8 +2,10 @@
 
     python3 -m experiments.diagnostics.trace_episode --run runs/main-grounded-s0 --scene-seed 900012
 
-The episode is the one ``eval.py success --seed-base S --episodes 1`` runs for scene seed S
-(same flow noise: :func:`sim.rollout.episode_noise`), in one env.  Per chunk: the step, the
+The episode is the one ``eval.py success --seed-base S --episodes 1`` runs for scene seed S, in
+one env: the scene kwargs, control mode, executed actions per chunk, reset rotation, action
+clipping and flow noise (:func:`sim.rollout.episode_noise`) all come from the places
+``eval.py`` takes them from (:func:`eval_settings`).  Per chunk: the step, the
 gripper's (x, y, z) and finger width, the object to move and its destination (true xy, and
 the focus head's prediction when the policy has one, metres), the yaws (degrees) of the gripper,
 the object to move and its destination, the object's height, the first predicted action, and
@@ -18,8 +20,8 @@ import torch
 
 from models.policy import FOCUS_SCALE
 from models.training import policy_of_run
-from sim.env import TabletopEnv
-from sim.rollout import episode_noise
+from sim.env import EVAL_SEED_BASE, TabletopEnv, run_scene_kwargs
+from sim.rollout import _as_numpy, _prepare, _to_batch_value, episode_noise
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,37 +45,64 @@ def _focus_prediction(policy, obs, features):
         return (policy.focus_head(kp).reshape(2, 2) * FOCUS_SCALE).tolist()
 
 
+def eval_settings(policy, task: str, seed: int = 0, n_action_steps: int | None = None,
+                  env_kwargs: dict | None = None) -> dict:
+    """The settings ``eval.py success`` hands :func:`sim.rollout.run_episodes` for ``policy`` on
+    ``task``, as the rollout itself validates them (``sim.rollout._prepare``'s dict: ``control``,
+    ``n_exec``, the action box ``low``/``high`` every action is clipped to, ``priv`` keys,
+    ``rotation``, ``env_kwargs``, ``H``/``A``).  ``env_kwargs`` None: ``eval.py success``'s scenes,
+    :func:`sim.env.run_scene_kwargs` of the run's saved config on the full table
+    (``eval.py: training_scene_kwargs(pol, narrow=False)``).  Episode count, scene seeds and
+    workers do not enter an episode's trajectory (``sim.rollout``'s seeding rule)."""
+    if env_kwargs is None:
+        env_kwargs = run_scene_kwargs(getattr(policy, "run_config", {}).get("run", {}), narrow=False)
+    return _prepare(policy, task, 1, seed=seed, seed_base=EVAL_SEED_BASE, workers=1, rotation=0.0,
+                    env_kwargs=env_kwargs, control=None, n_action_steps=n_action_steps, device="cpu",
+                    record_frames=False, instruction=None, progress=False)
+
+
 def policy_env(run_dir: str, task: str | None):
-    """``(policy, env, task)`` for a run: the policy in eval mode and one env built as ``eval.py``
-    builds it (the run's control mode, image size and start radius)."""
+    """``(policy, env, task)`` for a run: the policy in eval mode and one env built as ``eval.py
+    success`` builds its envs (:func:`eval_settings`: the policy's control mode, the run's scene
+    kwargs; the observation images at the env's default size, as ``eval.py``'s)."""
     policy = policy_of_run(run_dir).eval()
     run = getattr(policy, "run_config", {}).get("run", {})
     task = task or str(run.get("tasks", "place")).split(",")[0]
     if task == "all":
         raise SystemExit("the run trained on every task: pass --task")
-    env = TabletopEnv(task, control=policy.config.control, image_size=policy.backbone.image_size,
-                      start_radius=float(run.get("start_radius", 0.1)))
-    return policy, env, task
+    cfg = eval_settings(policy, task)
+    env = TabletopEnv(cfg["task"], control=cfg["control"], **cfg["env_kwargs"])
+    return policy, env, cfg["task"]
 
 
 def episode_chunks(policy, env, scene_seed: int, seed: int = 0, n_exec: int | None = None):
-    """Run the episode ``eval.py`` runs for ``scene_seed`` in ``env``; yield one dict per chunk:
-    ``obs``/``info`` before it, ``feats`` (``policy.encode_frames`` of that frame), ``chunk``
-    ``(horizon, action_dim)`` and ``steps``, a list of ``(obs, info)`` after each executed action.
-    The generator's return value (``StopIteration.value``) is ``(length, success)``."""
-    n_exec = n_exec or policy.n_action_steps
-    obs, info = env.reset(seed=scene_seed)
+    """Run the episode ``eval.py`` runs for ``scene_seed`` in ``env`` (built as :func:`policy_env`
+    builds it); yield one dict per chunk: ``obs``/``info`` before it, ``feats``
+    (``policy.encode_frames`` of that frame), ``chunk`` ``(horizon, action_dim)`` as predicted and
+    ``steps``, a list of ``(obs, info)`` after each executed action.  As in
+    ``sim.rollout._Rollout``: the batch holds the frame's tensors (and the policy's privileged info
+    keys), the first ``n_exec`` actions of each chunk are executed, each clipped to the env's action
+    box.  The generator's return value (``StopIteration.value``) is ``(length, success)``."""
+    cfg = eval_settings(policy, env.spec_task.name, seed, n_exec, env_kwargs={})
+    if env.control != cfg["control"]:
+        raise ValueError(f"env.control={env.control!r} but eval.py runs this policy with control={cfg['control']!r}")
+    obs, info = env.reset(seed=scene_seed, options={"rotation": cfg["rotation"]})
     step, call = 0, 0
     while True:
-        noise = torch.from_numpy(episode_noise(seed, scene_seed, call, policy.chunk_shape))[None]
-        batch = {k: (np.asarray(obs[k])[None] if k != "instruction" else [obs[k]]) for k in obs}
+        noise = torch.from_numpy(episode_noise(cfg["seed"], scene_seed, call, (cfg["H"], cfg["A"]))[None])
+        batch = {"top": torch.from_numpy(np.asarray(obs["top"])[None]),
+                 "wrist": torch.from_numpy(np.asarray(obs["wrist"])[None]),
+                 "state": torch.from_numpy(np.asarray(obs["state"], np.float32)[None]),
+                 "instruction": [str(obs["instruction"])]}
+        for k in cfg["priv"]:
+            batch[k] = _to_batch_value(np.asarray(info[k])[None], cfg["device"])
         with torch.no_grad():  # the frame is encoded once, for the chunk and the focus readout
             feats = policy.encode_frames(batch["top"], batch["wrist"])
-            chunk = policy.predict_action_chunk(batch, noise=noise, features=feats)[0].numpy()
+            chunk = _as_numpy(policy.predict_action_chunk(batch, noise=noise, features=feats))[0]
         rec = {"obs": obs, "info": info, "feats": feats, "chunk": chunk, "steps": []}
         done = False
-        for t in range(n_exec):
-            obs, r, term, trunc, info = env.step(chunk[t])
+        for t in range(cfg["n_exec"]):
+            obs, r, term, trunc, info = env.step(np.clip(chunk[t], cfg["low"], cfg["high"]))
             rec["steps"].append((obs, info))
             step += 1
             if term or trunc:
