@@ -80,6 +80,8 @@ class Config:
     log_every: int = config_field(25, "log a metrics line every N steps")
     focus_weight: float = config_field(1.0, "weight of that loss (models.policy.Policy.forward)")
     focus_near: float = config_field(0.05, "metres: down-weight focus points the gripper is at (0 = off)")
+    axis_near: float = config_field(0.0, "degrees: down-weight long-axis targets (--axis-aux) the gripper's yaw "
+                                    "lies on, weight min(1, angle / axis_near) (0 = off)")
     # the policy's architecture: every field of models.PolicyConfig is a flag of the same name
     policy: PolicyConfig = config_field(PolicyConfig, "the policy (models.PolicyConfig)")
     # training-distribution restriction (rotation-generalisation experiment)
@@ -131,7 +133,7 @@ TRAIN_RULES = {
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
     "warmup": ("int", (0, None)), "seed": ("int", (0, 2**31 - 1)), "out": ("str", None), "resume": ("bool", None),
     "device": ("str", None), "bf16": ("bool", None), "ckpt_every": ("int", (1, None)), "log_every": ("int", (1, None)),
-    "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "narrow": ("bool", None),
+    "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "axis_near": ("real", (0.0, 90.0)), "narrow": ("bool", None),
     "start_radius": ("real", (0.0, 0.2)), "eval_episodes": ("int", (0, None)), "eval_workers": ("int", (1, 64)),
     "eval_seed": ("int", (0, 2**31 - 1)),
 }
@@ -488,7 +490,7 @@ def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, dige
             torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight,
-                                   focus_near=cfg.focus_near)
+                                   focus_near=cfg.focus_near, axis_near=cfg.axis_near)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)

@@ -12,6 +12,7 @@
 #   QUEUE=align bash experiments/reproduce.sh  # only table 1f: single-task `align` runs and their failure modes
 #   QUEUE=tasks-new bash experiments/reproduce.sh  # only table 1b's current-design rows (two queues)
 #   QUEUE=tasks-anchor bash experiments/reproduce.sh  # only table 1b's --yaw-hint-anchor rows (two queues)
+#   QUEUE=tasks-near bash experiments/reproduce.sh    # only table 1b's --axis-near rows (two queues)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -160,6 +161,27 @@ tasks_new_anchor() {  # tasks_new_anchor SEED...: the new EquiVLA with the yaw a
     result "$R/success-all-grounded-axis-hint-anchor-s$s.json" success --run $r --episodes 50 --workers 1
   done
 }
+tasks_new_axis_near() {  # tasks_new_axis_near SEED...: the new EquiVLA with the axis loss down-weighted where the gripper's yaw lies on the axis (--axis-near 20)
+  local s r
+  for s in "$@"; do
+    r=runs/all-grounded-axis-hint-near-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE --axis-near 20 || return 1
+    result "$R/success-all-grounded-axis-hint-near-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+      --seed-base 900000
+  done
+}
+tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
+  local s v r
+  for s in "$@"; do
+    for v in baseline equiactor; do
+      r=runs/all-$v-axis-hint-anchor-s$s
+      COMMON="" train $r --variant $v --seed $s $NEW_RECIPE --yaw-hint-anchor || return 1
+      result "$R/success-all-$v-axis-hint-anchor-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+        --seed-base 900000
+      result "$R/success-all-$v-axis-hint-anchor-s$s.json" success --run $r --episodes 50 --workers 1
+    done
+  done
+}
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
@@ -264,13 +286,14 @@ case "${QUEUE:-all}" in
   tasks) tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
   tasks-a) tasks_setup; tasks_a; tasks_analyses ;;
   tasks-anchor) tasks_new_anchor 0 & tasks_new_anchor 1 & wait ;;
+  tasks-near) tasks_new_axis_near 0 & tasks_new_axis_near 1 & wait ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
     { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

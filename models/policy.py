@@ -629,7 +629,8 @@ class Policy(nn.Module):
         b = torch.distributions.Beta(torch.tensor(c.beta_alpha), torch.tensor(c.beta_beta)).sample((B,))
         return ((c.beta_s - b) / c.beta_s).clamp(0.0, 1.0).to(device)
 
-    def forward(self, batch: dict, noise_samples: int = 1, focus_weight: float = 1.0, focus_near: float = 0.0):
+    def forward(self, batch: dict, noise_samples: int = 1, focus_weight: float = 1.0, focus_near: float = 0.0,
+                axis_near: float = 0.0):
         """Flow-matching loss, Eq. (flow_loss): ``E || v(a_k, k, z, s) - (a - eps) ||^2`` (mean
         over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``.
 
@@ -643,7 +644,10 @@ class Policy(nn.Module):
         ``FOCUS_SCALE`` m); ``info["loss"]`` stays the flow-matching loss alone.  ``focus_near``
         > 0 (metres) weights each point by ``min(1, |point - gripper xy| / focus_near)``: most
         demo frames have the gripper at the block, where a keypoint that tracks the gripper
-        is "right", so without it the head learns to find the gripper, not the block."""
+        is "right", so without it the head learns to find the gripper, not the block.  ``axis_near``
+        > 0 (degrees) does the same for the axis head (:meth:`_axis_loss`): most demo frames have
+        the gripper's yaw on the axis of the object it is at, so without it the head learns to read
+        the gripper's yaw, not the object's axis."""
         self._check_fitted()
         n = int(noise_samples)
         if n < 1:
@@ -660,7 +664,7 @@ class Policy(nn.Module):
         extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
         an = self.yaw_to_head(self.action_norm.normalize(a), self.yaw_anchor(s_raw, extra))
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
-        axis = self._axis_loss(kp, batch.get("focus_axis"), an.device)
+        axis = self._axis_loss(kp, batch.get("focus_axis"), an.device, s_raw, axis_near)
         # the EquiActor reads the B contexts once for the n samples of each (context_repeats);
         # the baseline DiT gets every context row repeated
         shared = isinstance(self.actor, EquiActor)
@@ -683,11 +687,16 @@ class Policy(nn.Module):
             loss = loss + focus_weight * axis
         return loss, info
 
-    def _axis_loss(self, kp, focus_axis, device):
+    def _axis_loss(self, kp, focus_axis, device, s_raw=None, axis_near: float = 0.0):
         """The axis head's auxiliary loss (``None`` without an axis head or ``focus_axis``): half
         the mean squared error of the predicted ``(cos 2 yaw, sin 2 yaw)`` rows (the last
         ``AXIS_REP`` entries of ``kp``) against ``focus_axis`` (B, 2, 2), over the rows that are
-        defined (finite: objects with a long axis, :func:`sim.data.focus_axis`)."""
+        defined (finite: objects with a long axis, :func:`sim.data.focus_axis`).
+
+        ``axis_near`` > 0 (degrees; needs the raw state ``s_raw`` (B, >= 5)) weights each row by
+        ``min(1, e / axis_near)``, ``e`` in [0, 90] the angle between the row's axis and the
+        gripper's yaw modulo 180 degrees (from ``a conj(c)^2``, both rho_2: invariant), and
+        normalises by the weights' sum: a readout that reports the gripper's yaw gets no credit."""
         if self.axis_head is None or focus_axis is None:
             return None
         B = kp.shape[0]
@@ -695,6 +704,14 @@ class Policy(nn.Module):
                               else focus_axis).to(device).reshape(B, 2, 2)
         ok = torch.isfinite(tgt).all(-1)                                        # (B, 2)
         se = ((kp[:, -4:].reshape(B, 2, 2) - torch.nan_to_num(tgt)) ** 2).sum(-1)
+        if axis_near > 0:
+            if s_raw is None:
+                raise ValueError("axis_near needs the raw state (the gripper's yaw)")
+            c = _gripper_yaw(s_raw)
+            rel = _cmul(torch.nan_to_num(tgt), _cmul(c, c)[:, None], conj_b=True)      # (B, 2, 2)
+            e = torch.atan2(rel[..., 1], rel[..., 0]).abs() * (90.0 / math.pi)       # degrees in [0, 90]
+            w = (e / axis_near).clamp(max=1.0) * ok
+            return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
         return (se * ok).sum() / (2 * ok.sum()).clamp_min(1)
 
     def _focus_loss(self, kp, s_raw, focus_xy, focus_near: float, device):

@@ -114,9 +114,51 @@ def test_axis_loss_trains_the_axis_head_and_ignores_undefined_rows(variant, atte
     torch.manual_seed(1)
     _, info2 = p(dict(batch, focus_axis=torch.nan_to_num(tgt, nan=5.0).where(ok[..., None], torch.tensor(nan))))
     assert info2["axis_loss"] == pytest.approx(float(expect), rel=1e-5)
+    # forward passes axis_near on to the loss: re-weighted by the gripper's yaw of each state
+    torch.manual_seed(1)
+    _, info4 = p(batch, axis_near=45.0)
+    assert math.isfinite(info4["axis_loss"]) and info4["axis_loss"] != pytest.approx(info["axis_loss"], rel=1e-4)
     # without targets in the batch the loss is simply absent
     _, info3 = p({k: v for k, v in batch.items() if k != "focus_axis"})
     assert "axis_loss" not in info3
+
+
+@pytest.mark.parametrize("u", [2, 3, 4, 5, 8])
+def test_axis_near_gives_no_credit_for_reading_the_gripper_and_is_invariant(u):
+    """``axis_near``: a row whose axis lies on the gripper's yaw (mod 180 degrees) has weight 0, one
+    ``axis_near`` or more away weight 1, in between ``angle / axis_near``; the weights and the
+    loss are unchanged when targets (rho_2), predictions (rho_2) and the gripper's yaw (rho_1) are
+    rotated by any g of C_u; undefined rows stay out."""
+    from cyclic import Rep
+    from models.policy import Policy
+    torch.manual_seed(0)
+    B = 6
+    gam = torch.rand(B) * 2 * math.pi
+    s = torch.zeros(B, 6)
+    s[:, 3], s[:, 4] = torch.cos(gam), torch.sin(gam)
+    # row 0 at the gripper's yaw (+ pi: the same axis), row 1 at 0, 10, 20, 45, 80, 90 degrees from it
+    off = torch.tensor([0.0, 10.0, 20.0, 45.0, 80.0, 90.0]) * math.pi / 180
+    phi = torch.stack([gam + math.pi, gam + off], 1)
+    tgt = torch.stack([torch.cos(2 * phi), torch.sin(2 * phi)], -1)        # (B, 2, 2)
+    tgt[5, 0] = float("nan")
+    pred = torch.randn(B, 2, 2)
+    kp = torch.cat([torch.randn(B, 3), pred.reshape(B, 4)], 1)
+    head = type("H", (), {})()
+    fake = type("P", (), {"axis_head": head})()
+    loss = Policy._axis_loss(fake, kp, tgt, "cpu", s, axis_near=20.0)
+    w = torch.stack([torch.zeros(B), (off * 180 / math.pi / 20.0).clamp(max=1)], 1)
+    w[5, 0] = 0
+    se = ((pred - torch.nan_to_num(tgt)) ** 2).sum(-1)
+    torch.testing.assert_close(loss, (se * w).sum() / (2 * w.sum()), atol=1e-5, rtol=1e-5)
+    r1, r2 = Rep("1xR1", u), Rep("1xR2", u)
+    for g in range(u):
+        sg = s.clone()
+        sg[:, 3:5] = r1.act(g, s[:, 3:5])
+        kpg = torch.cat([kp[:, :3], r2.act(g, pred).reshape(B, 4)], 1)
+        lg = Policy._axis_loss(fake, kpg, r2.act(g, tgt), "cpu", sg, axis_near=20.0)
+        torch.testing.assert_close(lg, loss, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="raw state"):
+        Policy._axis_loss(fake, kp, tgt, "cpu", None, axis_near=20.0)
 
 
 def test_axis_aux_is_validated_and_off_by_default():
