@@ -170,6 +170,14 @@ tasks_new_axis_near() {  # tasks_new_axis_near SEED...: the new EquiVLA with the
       --seed-base 900000
   done
 }
+axis_first_frames() {  # axis_first_frames RUN...: the axis readout on the first frame of 40 align validation scenes
+  local r
+  for r in "$@"; do
+    [ -s "$R/grasp-yaw-first-$r.json" ] || { [ -d runs/$r ] && python3 -m experiments.diagnostics.grasp_yaw \
+      --run runs/$r --first-frames 40 --seed-base 900000 > "$R/grasp-yaw-first-$r.json.tmp" \
+      && mv "$R/grasp-yaw-first-$r.json.tmp" "$R/grasp-yaw-first-$r.json"; }
+  done
+}
 tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
   local s v r
   for s in "$@"; do
