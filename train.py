@@ -53,6 +53,9 @@ class Config:
                                           "regrasp recorded: sim.experts.run_episode), in DATA_DIR/<task>-<control>"
                                           "[-narrow]-recovery, scene seeds sim.RECOVERY_SEED_BASE+ (0 = none)")
     data_dir: str = config_field("data", "datasets live in DATA_DIR/<task>-<control>[-narrow]")
+    expert_yaw_rate: float = config_field(0.0, "radians per step: the largest yaw turn of the experts that collect "
+                                          "missing demos (0 = sim.env.MAX_DYAW, the env's limit; pass a --data-dir "
+                                          "of its own: a dataset collected at another rate is refused)")
     lerobot: str = config_field("", "train on this LeRobotDataset v3 directory instead of collecting (converted once "
                                 "into CACHE_DIR/lerobot-<digest>; needs an existing --backbone; sim/lerobot.py)")
     lerobot_keys: str = config_field("", "with --lerobot: ROLE=KEY,... for keys other than observation.images.top, "
@@ -104,6 +107,12 @@ class Config:
                 sim.task_spec(t)
             except ValueError as e:
                 raise ValueError(f"tasks={self.tasks!r}: {e}") from None
+        if self.expert_yaw_rate:
+            from sim.experts import check_yaw_rate
+            try:
+                check_yaw_rate(self.expert_yaw_rate)
+            except ValueError as e:
+                raise ValueError(f"expert_yaw_rate={self.expert_yaw_rate!r}: {e}") from None
         if isinstance(self.policy, dict):  # from a saved config.json
             self.policy = PolicyConfig(**self.policy)
         if not isinstance(self.policy, PolicyConfig):
@@ -126,7 +135,7 @@ class Config:
 
 TRAIN_RULES = {
     "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)),
-    "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
+    "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None), "expert_yaw_rate": ("real", (0.0, None)),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
     "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
@@ -294,6 +303,7 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
     from sim.collect import collect
 
     kw = cfg.scene_kwargs()
+    yaw_rate = float(cfg.expert_yaw_rate) if cfg.expert_yaw_rate else None
     dirs = []
     for t in tasks:
         for d, n, recovery, seed_start in dataset_parts(cfg, t):
@@ -309,10 +319,14 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
                 if old != kw:
                     raise SystemExit(f"dataset {d} was collected with scene settings {old}, this run asks for "
                                      f"{kw}: pass --data-dir elsewhere to collect a matching one")
+                if index.get("expert_yaw_rate") != yaw_rate:
+                    raise SystemExit(f"dataset {d} was collected with expert_yaw_rate="
+                                     f"{index.get('expert_yaw_rate') or 0.0}, this run asks for "
+                                     f"{yaw_rate or 0.0}: pass --data-dir elsewhere to collect a matching one")
             if have < n:
                 log(f"collecting {n} {'recovery ' if recovery else ''}demos of {t} into {d} ...")
                 summary = collect(t, n, d, control=cfg.policy.control, env_kwargs=kw, recovery=recovery,
-                                  seed_start=seed_start)
+                                  seed_start=seed_start, yaw_rate=yaw_rate)
                 log(json.dumps(summary))
     if dist.is_initialized():
         dist.barrier()

@@ -120,15 +120,16 @@ def check_collect_args(task, episodes, control="relative", image_size=IMAGE_SIZE
 
 
 _RECOVERY = False
+_YAW_RATE = None
 
 
-def _init(task, control, image_size, env_kwargs=None, recovery=False):
+def _init(task, control, image_size, env_kwargs=None, recovery=False, yaw_rate=None):
     """Create this process's env.  An exception here is kept and raised by the first
     :func:`_run` (a raising Pool initializer would make multiprocessing respawn workers forever)."""
-    global _ENV, _INIT_ERROR, _RECOVERY
+    global _ENV, _INIT_ERROR, _RECOVERY, _YAW_RATE
     os.environ.setdefault("MUJOCO_GL", "egl")
     _close_env()
-    _RECOVERY = bool(recovery)
+    _RECOVERY, _YAW_RATE = bool(recovery), yaw_rate
     try:
         from .env import TabletopEnv
         _ENV = TabletopEnv(task, control=control, image_size=image_size, **(env_kwargs or {}))
@@ -147,7 +148,7 @@ def _run(seed):
     from .experts import run_episode
     if _ENV is None:
         raise RuntimeError(f"the collection worker could not create its env: {_INIT_ERROR or 'not initialised'}")
-    return run_episode(_ENV, seed, recovery=_RECOVERY)
+    return run_episode(_ENV, seed, recovery=_RECOVERY, yaw_rate=_YAW_RATE)
 
 
 # ----------------------------------------------------------------------------- collection
@@ -187,7 +188,7 @@ def _finish_collection(pool, ok: bool, bar, writer) -> None:
 
 
 def _collect_seeds(writer, todo: list, workers: int, task: str, control: str, image_size: int,
-                   env_kwargs: dict, progress: bool, recovery: bool = False) -> int:
+                   env_kwargs: dict, progress: bool, recovery: bool = False, yaw_rate=None) -> int:
     """Run the expert on the seeds ``todo`` (in this process when ``workers == 1`` or there is
     at most one seed, else in a spawn pool) and add every episode to ``writer``; returns the
     number of env steps taken."""
@@ -197,11 +198,12 @@ def _collect_seeds(writer, todo: list, workers: int, task: str, control: str, im
     ok = False
     try:
         if workers == 1 or len(todo) <= 1:
-            _init(task, control, image_size, env_kwargs, recovery)
+            _init(task, control, image_size, env_kwargs, recovery, yaw_rate)
             it = map(_run, todo)
         else:
             pool = mp.get_context("spawn").Pool(workers, initializer=_init,
-                                                initargs=(task, control, image_size, env_kwargs, recovery))
+                                                initargs=(task, control, image_size, env_kwargs, recovery,
+                                                          yaw_rate))
             it = pool.imap(_run, todo, chunksize=1)
         for ep in it:
             writer.add(ep)
@@ -231,7 +233,8 @@ def _collect_summary(idx: dict, task: str, new_episodes: int, steps: int, dt: fl
 
 
 def collect(task, episodes, out, control="relative", image_size=IMAGE_SIZE, workers=None,
-            seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None, recovery=False) -> dict:
+            seed_start=0, episodes_per_shard=25, progress=True, env_kwargs=None, recovery=False,
+            yaw_rate=None) -> dict:
     """Collect demos into ``out``; returns the summary dict (see module docstring).
 
     ``env_kwargs`` go to ``TabletopEnv`` (e.g. ``sector``/``yaw_range`` for a narrow
@@ -242,26 +245,32 @@ def collect(task, episodes, out, control="relative", image_size=IMAGE_SIZE, work
     ``OSError`` naming the file (for disk full: "disk full ..."); what was committed stays.
     ``recovery=True`` collects *recovery demonstrations* instead (``sim.experts.run_episode``:
     a deliberate first miss, only the regrasp recorded); recorded in the index, so a dataset is
-    never resumed with the other kind."""
+    never resumed with the other kind.  ``yaw_rate`` (radians per step, None = the env's
+    ``MAX_DYAW``): the experts' largest yaw turn per step (``sim.experts.Expert``), recorded in
+    the index likewise."""
     if not isinstance(recovery, bool):
         raise ValueError(f"recovery must be True or False, got {recovery!r}")
+    if yaw_rate is not None:
+        from .experts import check_yaw_rate
+        yaw_rate = check_yaw_rate(yaw_rate)
     from .data import DemoWriter, check_resumable, inspect_dir
     from .env import CONTROL_HZ, TabletopEnv
     spec, env_kwargs = check_collect_args(task, episodes, control, image_size, workers,
                                           seed_start, episodes_per_shard, env_kwargs)
     index, _ = inspect_dir(out)
     if index is not None:
-        check_resumable(out, index, spec.name, control, image_size, env_kwargs, recovery)
+        check_resumable(out, index, spec.name, control, image_size, env_kwargs, recovery, yaw_rate)
     # anything else the env refuses shows here, before a worker starts
     TabletopEnv(spec.name, control=control, image_size=image_size, **env_kwargs).close()
     writer = DemoWriter(out, spec.name, control, image_size, CONTROL_HZ, episodes_per_shard,
-                        env_kwargs=env_kwargs, recovery=recovery)
+                        env_kwargs=env_kwargs, recovery=recovery, yaw_rate=yaw_rate)
     try:
         done = writer.done_seeds
         todo = [s for s in range(seed_start, seed_start + episodes) if s not in done]
         workers = workers or max(1, min(len(os.sched_getaffinity(0)), 8))
         t0 = time.time()
-        steps = _collect_seeds(writer, todo, workers, spec.name, control, image_size, env_kwargs, progress, recovery)
+        steps = _collect_seeds(writer, todo, workers, spec.name, control, image_size, env_kwargs, progress, recovery,
+                               yaw_rate)
         writer.flush()
         leftovers = writer.leftover_files()
     finally:
@@ -418,6 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recovery", action="store_true",
                    help="collect recovery demonstrations (a deliberate first miss; only the regrasp "
                         "is recorded: sim.experts.run_episode; default: ordinary demonstrations)")
+    p.add_argument("--yaw-rate", type=float, default=None,
+                   help="radians per step in (0, sim.env.MAX_DYAW]: the experts' largest yaw turn per step "
+                        "(default: MAX_DYAW, the env's limit)")
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary on stdout (default: a one-line text summary)")
     return p
@@ -435,12 +447,15 @@ def main(argv=None):
                                        a.seed_start, a.episodes_per_shard, kw)
         index, _ = inspect_dir(a.out)
         if index is not None:
-            check_resumable(a.out, index, spec.name, a.control, a.image_size, rec, a.recovery)
+            check_resumable(a.out, index, spec.name, a.control, a.image_size, rec, a.recovery, a.yaw_rate)
+        if a.yaw_rate is not None:
+            from .experts import check_yaw_rate
+            check_yaw_rate(a.yaw_rate)
     except (ValueError, DatasetError) as e:
         p.error(str(e))
     try:
         s = collect(a.task, a.episodes, a.out, a.control, a.image_size, a.workers, a.seed_start,
-                    a.episodes_per_shard, progress=True, env_kwargs=kw, recovery=a.recovery)
+                    a.episodes_per_shard, progress=True, env_kwargs=kw, recovery=a.recovery, yaw_rate=a.yaw_rate)
     except OSError as e:  # a failed write (disk full, ...) or a corrupted dataset file
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         raise SystemExit(1)

@@ -323,12 +323,14 @@ def inspect_dir(root) -> tuple[dict | None, list[str]]:
 
 
 def check_resumable(root, index: dict, task: str, control: str, image_size: int,
-                    env_kwargs: dict | None, recovery: bool = False) -> None:
+                    env_kwargs: dict | None, recovery: bool = False, yaw_rate: float | None = None) -> None:
     """Raise ``DatasetError`` unless ``index`` was collected with these settings (an index
-    without ``recovery`` holds ordinary demonstrations)."""
-    defaults = {"env_kwargs": {}, "recovery": False}
+    without ``recovery`` holds ordinary demonstrations, one without ``expert_yaw_rate`` the
+    experts' default turn rate)."""
+    defaults = {"env_kwargs": {}, "recovery": False, "expert_yaw_rate": None}
     for k, v in (("task", task), ("control", control), ("image_size", image_size),
-                 ("env_kwargs", env_kwargs or {}), ("recovery", bool(recovery))):
+                 ("env_kwargs", env_kwargs or {}), ("recovery", bool(recovery)),
+                 ("expert_yaw_rate", None if yaw_rate is None else float(yaw_rate))):
         have = index.get(k, defaults.get(k))
         if have != v:
             raise DatasetError(f"cannot resume {Path(root) / INDEX}: it has {k}={have!r}, "
@@ -349,7 +351,8 @@ class DemoWriter:
     _lock_fd = None
 
     def __init__(self, root, task: str, control: str, image_size: int, fps: int,
-                 episodes_per_shard: int = 25, env_kwargs: dict | None = None, recovery: bool = False):
+                 episodes_per_shard: int = 25, env_kwargs: dict | None = None, recovery: bool = False,
+                 yaw_rate: float | None = None):
         from .env import ACTION_REPS, STATE_REP, task_spec
         if not _is_int(episodes_per_shard) or episodes_per_shard < 1:
             raise ValueError(f"episodes_per_shard must be an integer >= 1, got {episodes_per_shard!r}")
@@ -368,7 +371,7 @@ class DemoWriter:
         try:
             index, _ = inspect_dir(self.root)  # again, now that we hold the lock
             if index is not None:
-                check_resumable(self.root, index, spec.name, control, image_size, env_kwargs, recovery)
+                check_resumable(self.root, index, spec.name, control, image_size, env_kwargs, recovery, yaw_rate)
                 self.index = index
             else:
                 self.index = {"format": FORMAT, "version": VERSION, "task": spec.name,
@@ -378,6 +381,8 @@ class DemoWriter:
                               "episodes": [], "shards": [], "failed_seeds": []}
                 if recovery:  # recovery demonstrations (sim.experts.run_episode(recovery=True))
                     self.index["recovery"] = True
+                if yaw_rate is not None:  # the experts' largest yaw turn per step (sim.experts.Expert)
+                    self.index["expert_yaw_rate"] = float(yaw_rate)
                 write_index(self.root, self.index)
         except BaseException:
             self.close()

@@ -34,6 +34,14 @@ def miss_offset_range(kind: str) -> tuple:
     return tuple(m + along - S.BLOCK_HALF for m in MISS_OFFSET)
 
 
+def check_yaw_rate(yaw_rate) -> float:
+    """``yaw_rate`` as a float in (0, ``MAX_DYAW``] (radians per step), else ``ValueError``."""
+    ok = isinstance(yaw_rate, (int, float, np.integer, np.floating)) and not isinstance(yaw_rate, bool)
+    if not ok or not math.isfinite(float(yaw_rate)) or not 0 < float(yaw_rate) <= MAX_DYAW:
+        raise ValueError(f"yaw_rate must be a number of radians per step in (0, {MAX_DYAW}], got {yaw_rate!r}")
+    return float(yaw_rate)
+
+
 def _nearest_yaw(base: float, period: float, current: float) -> float:
     """The angle in {base + k*period} nearest ``current`` (equivariant: shifts with both)."""
     k = round((current - base) / period)
@@ -47,14 +55,20 @@ class Expert:
         task: task short name or gymnasium id.
         control: ``"relative"`` or ``"absolute"`` - parameterisation of returned actions.
         seed: seeds the waypoint/timing noise (same seed -> same noise in any rotated scene).
+        yaw_rate: the largest yaw turn per step (radians, in (0, ``MAX_DYAW``]); None = ``MAX_DYAW``,
+            the env's own limit (the expert then turns to a grasp yaw within 1-4 steps of the
+            episode's start and holds it: nearly every demonstration frame has the gripper on
+            the object's axis).  A smaller rate spreads the turn over the approach.
     Use ``reset(obs, info)`` after ``env.reset`` and ``act(obs, info) -> action`` each step.
     """
 
-    def __init__(self, task: str, control: str = "relative", seed: int | None = None, miss_first: bool = False):
+    def __init__(self, task: str, control: str = "relative", seed: int | None = None, miss_first: bool = False,
+                 yaw_rate: float | None = None):
         self.spec = task_spec(task)
         self.control = control
         self.seed = seed
         self.miss_first = bool(miss_first)
+        self.max_dyaw = MAX_DYAW if yaw_rate is None else check_yaw_rate(yaw_rate)
 
     # ------------------------------------------------------------------
     def reset(self, obs, info):
@@ -142,7 +156,7 @@ class Expert:
         if n > vmax:
             dxy = dxy * (vmax / n)
         dz = float(np.clip(wp[2] - cur[2], -self.vz, self.vz))
-        dyaw = float(np.clip(wrap_angle(wp[3] - cur[3]), -MAX_DYAW, MAX_DYAW))
+        dyaw = float(np.clip(wrap_angle(wp[3] - cur[3]), -self.max_dyaw, self.max_dyaw))
         reached = (np.linalg.norm(wp[:2] - cur[:2]) < 1e-4 and abs(wp[2] - cur[2]) < 1e-4
                    and abs(float(wrap_angle(wp[3] - cur[3]))) < 1e-3)
         return np.array([dxy[0], dxy[1], dz, dyaw, grip]), reached
@@ -225,13 +239,14 @@ class Expert:
                         np.float32)
 
 
-def make_expert(task: str, control: str = "relative", seed: int | None = None, miss_first: bool = False) -> Expert:
+def make_expert(task: str, control: str = "relative", seed: int | None = None, miss_first: bool = False,
+                yaw_rate: float | None = None) -> Expert:
     """Construct the scripted expert for ``task`` (see ``Expert``)."""
-    return Expert(task, control=control, seed=seed, miss_first=miss_first)
+    return Expert(task, control=control, seed=seed, miss_first=miss_first, yaw_rate=yaw_rate)
 
 
 def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, options=None,
-                record: bool = True, recovery: bool = False) -> dict:
+                record: bool = True, recovery: bool = False, yaw_rate: float | None = None) -> dict:
     """Run the expert for one episode of ``env`` reset with ``seed``.
 
     Returns a dict with ``success`` (bool), ``physics_error`` (bool), ``length`` (T) and, if
@@ -249,7 +264,8 @@ def run_episode(env: TabletopEnv, seed: int, expert_seed: int | None = None, opt
     """
     env = env.unwrapped
     obs, info = env.reset(seed=seed, options=options)
-    expert = make_expert(env.task, env.control, seed if expert_seed is None else expert_seed, miss_first=recovery)
+    expert = make_expert(env.task, env.control, seed if expert_seed is None else expert_seed, miss_first=recovery,
+                         yaw_rate=yaw_rate)
     expert.reset(obs, info)
     start = None
     keys = ("top", "wrist", "state", "actions_relative", "actions_absolute", "focus_xy",
