@@ -95,3 +95,12 @@ def test_train_refuses_a_dataset_of_another_rate(tmp_path):
                               "--recovery-episodes", "0"])
     with pytest.raises(SystemExit, match="expert_yaw_rate"):
         train.ensure_data(other, ["align"])
+
+
+def test_expert_alignment_diagnostic_counts_frames_off_the_axis():
+    from experiments.diagnostics.expert_alignment import measure
+    fast, slow = measure("align", 2), measure("align", 2, yaw_rate=0.1)
+    for r in (fast, slow):
+        assert r["successes"] == 2 and r["frames"] > 20
+        assert 0 <= r["frac_off_45deg"] <= r["frac_off_20deg"] <= r["frac_off_10deg"] <= 1
+    assert slow["frac_off_10deg"] > fast["frac_off_10deg"]
