@@ -13,6 +13,7 @@
 #   QUEUE=tasks-new bash experiments/reproduce.sh  # only table 1b's current-design rows (two queues)
 #   QUEUE=tasks-anchor bash experiments/reproduce.sh  # only table 1b's --yaw-hint-anchor rows (two queues)
 #   QUEUE=tasks-near bash experiments/reproduce.sh    # only table 1b's --axis-near rows (two queues)
+#   QUEUE=tasks-slow bash experiments/reproduce.sh    # only table 1b's slow-turning-expert rows (two queues)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -178,6 +179,15 @@ axis_first_frames() {  # axis_first_frames RUN...: the axis readout on the first
       && mv "$R/grasp-yaw-first-$r.json.tmp" "$R/grasp-yaw-first-$r.json"; }
   done
 }
+tasks_new_slow() {  # tasks_new_slow SEED...: --axis-near 20 on demonstrations whose experts turn at most 0.1 rad per step
+  local s r
+  for s in "$@"; do
+    r=runs/all-grounded-axis-hint-near-slow-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE --axis-near 20 --data-dir data/yaw0.1 --expert-yaw-rate 0.1 || return 1
+    result "$R/success-all-grounded-axis-hint-near-slow-s$s-validation.json" success --run $r --episodes 50 \
+      --workers 1 --seed-base 900000
+  done
+}
 tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
   local s v r
   for s in "$@"; do
@@ -295,13 +305,14 @@ case "${QUEUE:-all}" in
   tasks-a) tasks_setup; tasks_a; tasks_analyses ;;
   tasks-anchor) tasks_new_anchor 0 & tasks_new_anchor 1 & wait ;;
   tasks-near) tasks_new_axis_near 0 & tasks_new_axis_near 1 & wait ;;
+  tasks-slow) tasks_new_slow 0 & tasks_new_slow 1 & wait ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
     { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -208,11 +208,17 @@ ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (a
                  ("equiactor-axis-hint", "baseline + EquiActor, current recipe"),
                  ("grounded-axis-hint", "EquiVLA, grounded perception, current recipe"),
                  ("grounded-axis-hint-yrel", "EquiVLA, current recipe + the yaw as a turn from the gripper's "
-                                             "(`--yaw-relative`; not adopted: worse on the validation scenes)"))
+                                             "(`--yaw-relative`; not adopted: worse on the validation scenes)"),
+                 ("grounded-axis-hint-anchor", "EquiVLA, current recipe + the yaw as a turn from the hint's "
+                                               "(`--yaw-hint-anchor`; not adopted: worse on the validation scenes)"))
 # the same policies on the validation scenes (900,000+), where the recipe's choices are made:
 # result-file suffix after the run name -> what differs
 VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recipe"),
                    ("grounded-axis-hint-yrel", "-validation", "the same + `--yaw-relative`"),
+                   ("grounded-axis-hint-anchor", "-validation", "the same + `--yaw-hint-anchor`"),
+                   ("grounded-axis-hint-near", "-validation", "the same + `--axis-near 20`"),
+                   ("grounded-axis-hint-near-slow", "-validation", "the same + `--axis-near 20`, experts turning "
+                                                                   "at most 0.1 rad per step (`--expert-yaw-rate 0.1`)"),
                    ("grounded-axis-hint", "-validation-n4", "the current recipe, re-planning every 4 steps "
                                                             "(`eval.py --n-action-steps 4`; trained with 8)"))
 
