@@ -395,13 +395,16 @@ def feature_cache(cfg: Config, policy, dataset, digest: str) -> dict[str, torch.
     if is_main() and not path.exists():
         from tqdm import tqdm
         t0 = time.time()
-        out: dict[str, list] = {}
+        out: dict[str, torch.Tensor] = {}  # filled in place: one copy of the features in memory
         n, bs = len(dataset.top), 128
         for i in tqdm(range(0, n, bs), desc="caching backbone features", unit="batch", file=sys.stderr):
             feats = policy.encode_frames(torch.from_numpy(dataset.top[i:i + bs]), torch.from_numpy(dataset.wrist[i:i + bs]))
             for k, v in feats.items():
-                out.setdefault(k, []).append(v.float().cpu())
-        safeio.save_safetensors(path, {k: torch.cat(v) for k, v in out.items()})
+                if k not in out:
+                    out[k] = torch.empty((n, *v.shape[1:]), dtype=torch.float32)
+                out[k][i:i + len(v)] = v.float().cpu()
+        safeio.save_safetensors(path, out)
+        del out
         log(f"cached features of {n} frames in {time.time() - t0:.1f}s -> {path}")
     if dist.is_initialized():
         dist.barrier()

@@ -134,8 +134,9 @@ def _canonical_header(header: dict) -> bytes:
     return json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
 
 
-def _split(raw: bytes, path) -> tuple[dict, bytes]:
-    """Parse a safetensors byte string into (header dict, data section)."""
+def _split(raw: bytes, path) -> tuple[dict, memoryview]:
+    """Parse a safetensors byte string into (header dict, data section); the data section is a
+    view of ``raw``, not a copy (the feature caches are gigabytes)."""
     if len(raw) < 8:
         raise IntegrityError(f"{path}: truncated ({len(raw)} bytes), not a safetensors file")
     (n,) = struct.unpack("<Q", raw[:8])
@@ -147,7 +148,7 @@ def _split(raw: bytes, path) -> tuple[dict, bytes]:
         raise IntegrityError(f"{path}: corrupted safetensors header ({e})") from e
     if not isinstance(header, dict):
         raise IntegrityError(f"{path}: corrupted safetensors header (not an object)")
-    return header, raw[8 + n:]
+    return header, memoryview(raw)[8 + n:]
 
 
 def content_digest(header: dict, data: bytes) -> str:
@@ -183,6 +184,7 @@ def save_safetensors(path, tensors: dict, metadata: dict | None = None) -> str:
     raw = save(clean, metadata=meta or None)
     header, data = _split(raw, path)
     meta[DIGEST_KEY] = content_digest(header, data)
+    del raw, data  # one serialised copy alive at a time
     raw = save(clean, metadata=meta)
     atomic_write(path, raw)
     return sha256_bytes(raw)
