@@ -25,7 +25,7 @@ def test_first_frames_measure_the_axis_against_the_object_and_the_gripper(tmp_pa
     assert grasp_yaw.main(["--run", str(tmp_path / "pol"), "--first-frames", "3", "--seed-base", "900000"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["frames"] == 3 and "demo" not in res
-    for k in ("policy", "axis", "hint", "gripper", "axis_vs_gripper"):
+    for k in ("policy", "axis", "hint", "gripper", "axis_vs_gripper", "dest_axis"):
         assert 0.0 <= res[k]["median"] <= 90.0
     # the gripper's angle is the scene's own: recompute it from the env
     env = TabletopEnv("align", control="absolute", start_radius=0.1)

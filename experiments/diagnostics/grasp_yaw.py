@@ -13,7 +13,8 @@ On demonstration frames of the episodes ``A:B`` before the expert first closes t
 * ``demo``: the demonstrated action's yaw (the expert's own aim at that frame);
 * ``gripper``: the gripper's yaw at that frame (how aligned the frames already are),
 
-and ``axis_vs_gripper``, the angle between the predicted axis and the gripper's yaw: a readout
+and ``dest_axis``, the predicted axis of the destination (the marker) against its true yaw, and
+``axis_vs_gripper``, the angle between the predicted axis and the gripper's yaw: a readout
 that reports the gripper's yaw instead of the object's axis has it near 0.  Most pre-grasp
 demonstration frames have the gripper already on the axis (the expert turns first, 0.5 rad per
 step), so these frames cannot tell the two apart;
@@ -60,11 +61,12 @@ def measure(policy, ds: DemoDataset, episodes: range, task: str, every: int = 3,
                "state": torch.from_numpy(ds.state[r]).float(),
                "instruction": [ds.instructions[ds.frame_episode[j]] for j in r]}
         _angles(policy, obs, ds.object_yaw[r, mover], out,
-                demo=np.arctan2(ds.actions_absolute[r, 4], ds.actions_absolute[r, 3]))
+                demo=np.arctan2(ds.actions_absolute[r, 4], ds.actions_absolute[r, 3]),
+                dest_yaw=ds.object_yaw[r, TASK_SPECS[task].dest])
     return _summary(out, len(rows))
 
 
-def _angles(policy, obs: dict, yaw: np.ndarray, out: dict, demo=None) -> None:
+def _angles(policy, obs: dict, yaw: np.ndarray, out: dict, demo=None, dest_yaw=None) -> None:
     """Append each frame's angles (radians, before wrapping) to ``out``'s lists: the policy's,
     axis', hint's, gripper's (and the demonstration's) yaw minus the object's ``yaw``, and the
     axis' minus the gripper's."""
@@ -80,6 +82,8 @@ def _angles(policy, obs: dict, yaw: np.ndarray, out: dict, demo=None) -> None:
     out["hint"].append(np.arctan2(hint[:, 1], hint[:, 0]) - yaw)
     out["gripper"].append(grip - yaw)
     out["axis_vs_gripper"].append(axis - grip)
+    if dest_yaw is not None:
+        out.setdefault("dest_axis", []).append(0.5 * np.arctan2(kp[:, -1].numpy(), kp[:, -2].numpy()) - dest_yaw)
     if demo is not None:
         out["demo"].append(demo - yaw)
 
@@ -99,7 +103,8 @@ def measure_first_frames(policy, task: str, scene_seeds) -> dict:
                    "wrist": torch.from_numpy(np.asarray(o["wrist"])[None]),
                    "state": torch.from_numpy(np.asarray(o["state"], np.float32)[None]),
                    "instruction": [str(o["instruction"])]}
-            _angles(policy, obs, np.asarray([float(info["object_yaw"][mover])]), out)
+            _angles(policy, obs, np.asarray([float(info["object_yaw"][mover])]), out,
+                    dest_yaw=np.asarray([float(info["object_yaw"][TASK_SPECS[cfg["task"]].dest])]))
     finally:
         env.close()
     return _summary(out, len(scene_seeds))
