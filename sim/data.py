@@ -16,7 +16,9 @@ parameterisations of the executed command, whichever mode was used to collect),
 ``index.json``: ``format``, ``version``, ``task``, ``gym_id``, ``control`` (mode executed),
 ``fps``, ``image_size``, ``state_rep``, ``action_reps``, ``episodes`` (list of ``{id, seed,
 instruction, length, shard}``), ``shards`` (list of ``{file, sha256, bytes, episodes}``),
-``failed_seeds``, ``env_kwargs``, ``sha256`` (digest of the rest, version 2).
+``failed_seeds``, ``env_kwargs``, ``sha256`` (digest of the rest, version 2); optional:
+``recovery`` (true: recovery demonstrations) and ``expert_yaw_rate`` (radians per step: the
+experts' largest yaw turn, when not the env's ``MAX_DYAW``).
 
 Rotation rules of the stored arrays: ``state`` follows ``sim.STATE_REP``, the action arrays
 ``sim.ACTION_REPS``; ``focus_xy`` rows and ``object_pos[..., :2]`` are rho_1; ``top`` images
