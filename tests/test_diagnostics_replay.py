@@ -18,6 +18,8 @@ from models.policy import build_policy, save_pretrained
 from sim.env import run_scene_kwargs
 from sim.rollout import run_episodes
 
+from scripts import load_script
+
 SEED_BASE = 900_000
 BK = dict(image_size=64, patch=8, vit_dim=16, vit_depth=1, heads=2)
 
@@ -56,7 +58,7 @@ def _replay(tr, policy, env, seed, noise_seed=0):
 
 @pytest.mark.parametrize("control,tasks", [("absolute", "all"), ("relative", "place,align")])
 def test_episode_chunks_replays_run_episodes_frame_by_frame(tmp_path, control, tasks):
-    import experiments.diagnostics.trace_episode as tr
+    tr = load_script("experiments/diagnostics/trace_episode.py")
     policy, env, task = tr.policy_env(str(_policy_dir(tmp_path, control, tasks)), "align")
     assert task == "align" and env.control == control
     # the scenes eval.py success draws (full table, the run's start disk), short episodes
@@ -80,8 +82,7 @@ def test_episode_chunks_replays_run_episodes_frame_by_frame(tmp_path, control, t
 def test_failure_modes_counts_the_episodes_eval_py_prints(tmp_path, capsys):
     """A policy whose run config names all four tasks: ``failure_modes --task align`` and
     ``eval.py success --tasks align --workers 1`` give the same per-episode success and length."""
-    from experiments.diagnostics import failure_modes
-    from scripts import load_script
+    failure_modes = load_script("experiments/diagnostics/failure_modes.py")
     run = str(_policy_dir(tmp_path, "absolute", "all"))
     args = ["--episodes", "2", "--seed-base", str(SEED_BASE)]
     load_script("eval.py").main(["success", "--run", run, "--tasks", "align", "--workers", "1", "--json"] + args)
@@ -94,7 +95,7 @@ def test_failure_modes_counts_the_episodes_eval_py_prints(tmp_path, capsys):
 
 
 def test_episode_chunks_refuses_an_env_of_another_control(tmp_path):
-    import experiments.diagnostics.trace_episode as tr
+    tr = load_script("experiments/diagnostics/trace_episode.py")
     policy, env, _ = tr.policy_env(str(_policy_dir(tmp_path, "absolute", "all")), "place")
     other = tr.TabletopEnv("place", control="relative")
     with pytest.raises(ValueError, match="control"):

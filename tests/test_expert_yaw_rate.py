@@ -98,7 +98,8 @@ def test_train_refuses_a_dataset_of_another_rate(tmp_path):
 
 
 def test_expert_alignment_diagnostic_counts_frames_off_the_axis():
-    from experiments.diagnostics.expert_alignment import measure
+    from scripts import load_script
+    measure = load_script("experiments/diagnostics/expert_alignment.py").measure
     fast, slow = measure("align", 2), measure("align", 2, yaw_rate=0.1)
     for r in (fast, slow):
         assert r["successes"] == 2 and r["frames"] > 20

@@ -10,11 +10,13 @@ import torch
 
 from models.policy import build_policy, save_pretrained
 
+from scripts import load_script
+
 BK = dict(image_size=64, patch=8, vit_dim=16, vit_depth=1, heads=2)
 
 
 def test_first_frames_measure_the_axis_against_the_object_and_the_gripper(tmp_path, capsys):
-    from experiments.diagnostics import grasp_yaw
+    grasp_yaw = load_script("experiments/diagnostics/grasp_yaw.py")
     from sim.env import TASK_SPECS, TabletopEnv
     torch.manual_seed(0)
     p = build_policy("equivla", 4, control="absolute", fields=2, depth=1, heads=1, horizon=4, n_action_steps=4,
@@ -40,6 +42,6 @@ def test_first_frames_measure_the_axis_against_the_object_and_the_gripper(tmp_pa
 
 def test_exactly_one_source_of_frames(tmp_path):
     import pytest
-    from experiments.diagnostics import grasp_yaw
+    grasp_yaw = load_script("experiments/diagnostics/grasp_yaw.py")
     with pytest.raises(SystemExit):
         grasp_yaw.main(["--run", str(tmp_path)])

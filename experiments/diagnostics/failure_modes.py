@@ -34,7 +34,7 @@ import sim
 from sim import scene as S
 from sim.env import ALIGN_YAW_TOLERANCE, SUCCESS_DISTANCE, rot2, wrap_angle
 
-from .trace_episode import episode_chunks, policy_env
+from experiments.diagnostics.trace_episode import episode_chunks, policy_env
 
 
 

@@ -91,7 +91,7 @@ def _angles(policy, obs: dict, yaw: np.ndarray, out: dict, demo=None, dest_yaw=N
 def measure_first_frames(policy, task: str, scene_seeds) -> dict:
     """The same angles on the first frame of each scene ``env.reset(seed)`` (``eval.py``'s env:
     :func:`experiments.diagnostics.trace_episode.policy_env`'s settings), no demonstration."""
-    from .trace_episode import eval_settings
+    from experiments.diagnostics.trace_episode import eval_settings
     cfg = eval_settings(policy, task)
     env = TabletopEnv(cfg["task"], control=cfg["control"], **cfg["env_kwargs"])
     out = {k: [] for k in ("policy", "axis", "hint", "gripper", "axis_vs_gripper")}
