@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 import sim
+from scenes import assert_absolute_actions_rotate
 from sim.data import DatasetError, read_index
-from sim.env import MAX_DYAW, rot2
+from sim.env import MAX_DYAW
 from sim.experts import check_yaw_rate
 
 
@@ -53,11 +54,7 @@ def test_a_slow_expert_is_equivariant(theta):
     a1 = sim.run_episode(env, 8, options={"rotation": theta}, yaw_rate=0.1)
     env.close()
     n = min(25, a0["length"], a1["length"])
-    R = rot2(theta)
-    ab0, ab1 = a0["actions_absolute"][:n], a1["actions_absolute"][:n]
-    np.testing.assert_allclose(ab1[:, :2], ab0[:, :2] @ R.T, atol=1e-4)
-    np.testing.assert_allclose(ab1[:, 3:5], ab0[:, 3:5] @ R.T, atol=1e-4)
-    np.testing.assert_allclose(ab1[:, [2, 5]], ab0[:, [2, 5]], atol=1e-4)
+    assert_absolute_actions_rotate(a0["actions_absolute"][:n], a1["actions_absolute"][:n], theta)
 
 
 @pytest.mark.parametrize("bad", [0, -0.1, MAX_DYAW + 0.01, float("nan"), True, "0.1"])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import sim
+from scenes import assert_absolute_actions_rotate
 from sim import scene as S
 from sim.data import DatasetError, DemoDataset, read_index
 from sim.env import rot2
@@ -52,11 +53,7 @@ def test_recovery_demonstrations_are_equivariant(theta):
     a1 = sim.run_episode(env, 11, options={"rotation": theta}, record=True, recovery=True)
     assert a0["start"] == a1["start"]
     n = min(20, a0["length"], a1["length"])
-    R = rot2(theta)
-    ab0, ab1 = a0["actions_absolute"][:n], a1["actions_absolute"][:n]
-    np.testing.assert_allclose(ab1[:, :2], ab0[:, :2] @ R.T, atol=1e-4)
-    np.testing.assert_allclose(ab1[:, 3:5], ab0[:, 3:5] @ R.T, atol=1e-4)
-    np.testing.assert_allclose(ab1[:, [2, 5]], ab0[:, [2, 5]], atol=1e-4)
+    assert_absolute_actions_rotate(a0["actions_absolute"][:n], a1["actions_absolute"][:n], theta)
 
 
 def test_recovery_dataset_is_recorded_and_never_mixed(tmp_path):
