@@ -135,14 +135,16 @@ class Config:
 
 TRAIN_RULES = {
     "data_fraction": ("real", (1e-6, 1.0)), "episodes": ("int", (1, 100_000)),
-    "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None), "expert_yaw_rate": ("real", (0.0, None)),
+    "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
+    "expert_yaw_rate": ("real", (0.0, None)),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
     "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
     "warmup": ("int", (0, None)), "seed": ("int", (0, 2**31 - 1)), "out": ("str", None), "resume": ("bool", None),
     "device": ("str", None), "bf16": ("bool", None), "ckpt_every": ("int", (1, None)), "log_every": ("int", (1, None)),
-    "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "axis_near": ("real", (0.0, 90.0)), "narrow": ("bool", None),
+    "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "axis_near": ("real", (0.0, 90.0)),
+    "narrow": ("bool", None),
     "start_radius": ("real", (0.0, 0.2)), "eval_episodes": ("int", (0, None)), "eval_workers": ("int", (1, 64)),
     "eval_seed": ("int", (0, 2**31 - 1)),
 }

@@ -859,7 +859,8 @@ class Policy(nn.Module):
         if self._anchored and (bool((self.action_norm.scale[3:5] != 1).any())
                                or bool((self.action_norm.offset[3:5] != 0).any())):
             raise ValueError("fit_normalizer: an anchored yaw (yaw_relative, yaw_hint_anchor) needs the actions' "
-                             "yaw entries [3:5] to be unit (cos, sin) vectors (the normaliser then leaves them as is); these are not")
+                             "yaw entries [3:5] to be unit (cos, sin) vectors (the normaliser then leaves them "
+                             "as is); these are not")
         return self
 
     # ------------------------------------------------------------------ the rollout protocol (sim.rollout)
@@ -902,7 +903,8 @@ class Policy(nn.Module):
         what the action head predicts (``head_action_rep``; ``rotate_actions`` unless an anchored
         yaw, ``yaw_relative`` or ``yaw_hint_anchor``, makes the yaw entries invariant), so
         ``predict_action_chunk(g.o, rotate_noise(eps, g))`` equals
-        ``rotate_actions(predict_action_chunk(o, eps), g)`` for an exactly equivariant policy (Prop. flow_equivariance (ii))."""
+        ``rotate_actions(predict_action_chunk(o, eps), g)`` for an exactly equivariant policy
+        (Prop. flow_equivariance (ii))."""
         return self.head_action_rep.act(g, _tensor(noise, "noise"))
 
     def num_parameters(self) -> dict:

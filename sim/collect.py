@@ -119,17 +119,16 @@ def check_collect_args(task, episodes, control="relative", image_size=IMAGE_SIZE
 # ----------------------------------------------------------------------------- workers
 
 
-_RECOVERY = False
-_YAW_RATE = None
+_EXPERT_KW: dict = {}  # this process's sim.experts.run_episode options (recovery, yaw_rate)
 
 
 def _init(task, control, image_size, env_kwargs=None, recovery=False, yaw_rate=None):
     """Create this process's env.  An exception here is kept and raised by the first
     :func:`_run` (a raising Pool initializer would make multiprocessing respawn workers forever)."""
-    global _ENV, _INIT_ERROR, _RECOVERY, _YAW_RATE
+    global _ENV, _INIT_ERROR, _EXPERT_KW
     os.environ.setdefault("MUJOCO_GL", "egl")
     _close_env()
-    _RECOVERY, _YAW_RATE = bool(recovery), yaw_rate
+    _EXPERT_KW = {"recovery": bool(recovery), "yaw_rate": yaw_rate}
     try:
         from .env import TabletopEnv
         _ENV = TabletopEnv(task, control=control, image_size=image_size, **(env_kwargs or {}))
@@ -148,7 +147,7 @@ def _run(seed):
     from .experts import run_episode
     if _ENV is None:
         raise RuntimeError(f"the collection worker could not create its env: {_INIT_ERROR or 'not initialised'}")
-    return run_episode(_ENV, seed, recovery=_RECOVERY, yaw_rate=_YAW_RATE)
+    return run_episode(_ENV, seed, **_EXPERT_KW)
 
 
 # ----------------------------------------------------------------------------- collection
@@ -445,12 +444,12 @@ def main(argv=None):
             kw["start_radius"] = a.start_radius
         spec, rec = check_collect_args(a.task, a.episodes, a.control, a.image_size, a.workers,
                                        a.seed_start, a.episodes_per_shard, kw)
-        index, _ = inspect_dir(a.out)
-        if index is not None:
-            check_resumable(a.out, index, spec.name, a.control, a.image_size, rec, a.recovery, a.yaw_rate)
         if a.yaw_rate is not None:
             from .experts import check_yaw_rate
             check_yaw_rate(a.yaw_rate)
+        index, _ = inspect_dir(a.out)
+        if index is not None:
+            check_resumable(a.out, index, spec.name, a.control, a.image_size, rec, a.recovery, a.yaw_rate)
     except (ValueError, DatasetError) as e:
         p.error(str(e))
     try:
