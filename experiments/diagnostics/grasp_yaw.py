@@ -54,26 +54,31 @@ def measure(policy, ds: DemoDataset, episodes: range, task: str, every: int = 3,
         closed = np.nonzero(ds.actions_absolute[s:s + L, 5] > 0)[0]
         rows += [s + t for t in range(0, int(closed[0]) if len(closed) else L, every)]
     rows = np.asarray(rows, np.int64)
-    out = {k: [] for k in ("policy", "axis", "hint", "demo", "gripper", "axis_vs_gripper")}
+    out = {k: [] for k in KEYS + ("demo",)}
     for i in range(0, len(rows), batch):
         r = rows[i:i + batch]
         obs = {"top": torch.from_numpy(ds.top[r]), "wrist": torch.from_numpy(ds.wrist[r]),
                "state": torch.from_numpy(ds.state[r]).float(),
                "instruction": [ds.instructions[ds.frame_episode[j]] for j in r]}
-        _angles(policy, obs, ds.object_yaw[r, mover], out,
-                demo=np.arctan2(ds.actions_absolute[r, 4], ds.actions_absolute[r, 3]),
-                dest_yaw=ds.object_yaw[r, TASK_SPECS[task].dest])
+        _angles(policy, obs, ds.object_yaw[r, mover], ds.object_yaw[r, TASK_SPECS[task].dest], out,
+                demo=np.arctan2(ds.actions_absolute[r, 4], ds.actions_absolute[r, 3]))
     return _summary(out, len(rows))
 
 
-def _angles(policy, obs: dict, yaw: np.ndarray, out: dict, demo=None, dest_yaw=None) -> None:
-    """Append each frame's angles (radians, before wrapping) to ``out``'s lists: the policy's,
-    axis', hint's, gripper's (and the demonstration's) yaw minus the object's ``yaw``, and the
-    axis' minus the gripper's."""
+KEYS = ("policy", "axis", "hint", "gripper", "axis_vs_gripper", "dest_axis")
+
+
+def _angles(policy, obs: dict, yaw: np.ndarray, dest_yaw: np.ndarray, out: dict, demo=None) -> None:
+    """Append each frame's angles (radians, before wrapping) to ``out``'s lists (:data:`KEYS`):
+    the policy's, axis', hint's, gripper's (and the demonstration's) yaw minus the object's
+    ``yaw``, the axis' minus the gripper's, and the destination row's axis minus ``dest_yaw``.
+    Layouts: ``yaw``, ``dest_yaw``, ``demo`` ``(B,)`` radians; ``obs`` a batch of B frames."""
     with torch.no_grad():
-        kp = policy.context(policy.encode_frames(obs["top"], obs["wrist"]), obs["instruction"], len(yaw))[-1]
+        feats = policy.encode_frames(obs["top"], obs["wrist"])  # once, for the readout and the chunk
+        kp = policy.context(feats, obs["instruction"], len(yaw))[-1]
         hint = yaw_hints(kp[:, -4:], obs["state"]).numpy()
-        act = np.asarray(policy.predict_action_chunk(obs, noise=torch.zeros(len(yaw), *policy.chunk_shape)))
+        act = np.asarray(policy.predict_action_chunk(obs, noise=torch.zeros(len(yaw), *policy.chunk_shape),
+                                                     features=feats))
     st = obs["state"].numpy()
     grip = np.arctan2(st[:, 4], st[:, 3])
     axis = 0.5 * np.arctan2(kp[:, -3].numpy(), kp[:, -4].numpy())
@@ -82,8 +87,7 @@ def _angles(policy, obs: dict, yaw: np.ndarray, out: dict, demo=None, dest_yaw=N
     out["hint"].append(np.arctan2(hint[:, 1], hint[:, 0]) - yaw)
     out["gripper"].append(grip - yaw)
     out["axis_vs_gripper"].append(axis - grip)
-    if dest_yaw is not None:
-        out.setdefault("dest_axis", []).append(0.5 * np.arctan2(kp[:, -1].numpy(), kp[:, -2].numpy()) - dest_yaw)
+    out["dest_axis"].append(0.5 * np.arctan2(kp[:, -1].numpy(), kp[:, -2].numpy()) - dest_yaw)
     if demo is not None:
         out["demo"].append(demo - yaw)
 
@@ -94,8 +98,8 @@ def measure_first_frames(policy, task: str, scene_seeds) -> dict:
     from experiments.diagnostics.trace_episode import eval_settings
     cfg = eval_settings(policy, task)
     env = TabletopEnv(cfg["task"], control=cfg["control"], **cfg["env_kwargs"])
-    out = {k: [] for k in ("policy", "axis", "hint", "gripper", "axis_vs_gripper")}
-    mover = TASK_SPECS[cfg["task"]].mover
+    out = {k: [] for k in KEYS}
+    spec = TASK_SPECS[cfg["task"]]
     try:
         for sd in scene_seeds:
             o, info = env.reset(seed=int(sd), options={"rotation": cfg["rotation"]})
@@ -103,8 +107,8 @@ def measure_first_frames(policy, task: str, scene_seeds) -> dict:
                    "wrist": torch.from_numpy(np.asarray(o["wrist"])[None]),
                    "state": torch.from_numpy(np.asarray(o["state"], np.float32)[None]),
                    "instruction": [str(o["instruction"])]}
-            _angles(policy, obs, np.asarray([float(info["object_yaw"][mover])]), out,
-                    dest_yaw=np.asarray([float(info["object_yaw"][TASK_SPECS[cfg["task"]].dest])]))
+            yaws = np.asarray(info["object_yaw"], np.float64)
+            _angles(policy, obs, yaws[[spec.mover]], yaws[[spec.dest]], out)
     finally:
         env.close()
     return _summary(out, len(scene_seeds))
@@ -113,8 +117,6 @@ def measure_first_frames(policy, task: str, scene_seeds) -> dict:
 def _summary(out: dict, frames: int) -> dict:
     res = {"frames": int(frames)}
     for k, v in out.items():
-        if not v:
-            continue
         d = _mod_pi_deg(np.concatenate(v))
         res[k] = {"median": round(float(np.median(d)), 1), "mean": round(float(d.mean()), 1),
                   "p90": round(float(np.percentile(d, 90)), 1)}
