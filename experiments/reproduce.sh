@@ -14,6 +14,7 @@
 #   QUEUE=tasks-anchor bash experiments/reproduce.sh  # only table 1b's --yaw-hint-anchor rows (two queues)
 #   QUEUE=tasks-near bash experiments/reproduce.sh    # only table 1b's --axis-near rows (two queues)
 #   QUEUE=tasks-slow bash experiments/reproduce.sh    # only table 1b's slow-turning-expert rows (two queues)
+#   QUEUE=tasks-objects bash experiments/reproduce.sh # only table 1b's --axis-objects rows (two queues)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -188,6 +189,15 @@ tasks_new_slow() {  # tasks_new_slow SEED...: --axis-near 20 on demonstrations w
       --workers 1 --seed-base 900000
   done
 }
+tasks_new_objects() {  # tasks_new_objects SEED...: the new EquiVLA with one axis pool per named object and one shared axis map (--axis-objects)
+  local s r
+  for s in "$@"; do
+    r=runs/all-grounded-axis-hint-objects-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE --axis-objects || return 1
+    result "$R/success-all-grounded-axis-hint-objects-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+      --seed-base 900000
+  done
+}
 tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
   local s v r
   for s in "$@"; do
@@ -306,13 +316,14 @@ case "${QUEUE:-all}" in
   tasks-anchor) tasks_new_anchor 0 & tasks_new_anchor 1 & wait ;;
   tasks-near) tasks_new_axis_near 0 & tasks_new_axis_near 1 & wait ;;
   tasks-slow) tasks_new_slow 0 & tasks_new_slow 1 & wait ;;
+  tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
     { until [ -f checkpoints/backbone-all-absolute.safetensors ]; do sleep 30; done; tasks_new_others 0 1; } & wait
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -73,6 +73,7 @@ VARIANTS = ("baseline", "equiactor", "equivla")
 GROUNDINGS = ("none", "fused")  # EquiVLA perception: the paper's, or language-grounded (PolicyConfig.grounding)
 
 
+AXIS_POOL_REP = "2xR1"  # axis_objects: positions of the two axis pools (object, destination), unit-grid coordinates
 AXIS_REP = "2xR2"  # axis_aux: (cos 2 yaw, sin 2 yaw) of the object to move and of its destination
 HINT_REP = "2xR1 + 4x0"  # axis_hint: grasp and place gripper yaws (cos, sin), then their turns' cos/sin
 # yaw_relative: the absolute action [x, y, z, cos, sin, width] with its yaw as the turn from the
@@ -128,6 +129,10 @@ class PolicyConfig:
                                   "(needs keypoints; EquiVLA needs grounding=fused)")
     axis_attention: int = config_field(0, "with axis_aux: pool the tokens with this many attention channels of "
                                        "their own (invariant logits) instead of the keypoints' attention (0)")
+    axis_objects: bool = config_field(False, "with axis_aux, beyond the paper: one attention pool per named object "
+                                      "(object to move, destination), each pool's position trained towards that "
+                                      "object's focus point, and one shared equivariant map reading each pool's long "
+                                      "axis (Policy.axis_readout); the pools' positions (2xR1) join the keypoints")
     axis_hint: bool = config_field(False, "with axis_aux: also feed the action head the two gripper yaws those axes "
                                    "imply (grasp: the object's axis nearest the gripper's; place: the gripper turned "
                                    "by the object-to-destination angle), as rho_1 vectors and invariant cos/sin "
@@ -176,6 +181,10 @@ class PolicyConfig:
             raise ValueError("axis_aux needs keypoints > 0 (it pools the tokens with the keypoints' attention)")
         if self.axis_attention and not self.axis_aux:
             raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
+        if self.axis_objects and not self.axis_aux:
+            raise ValueError("axis_objects needs axis_aux (it is a design of the axis readout)")
+        if self.axis_objects and self.axis_attention:
+            raise ValueError("axis_objects has its own two pools (one per named object): leave axis_attention at 0")
         if self.axis_hint and not self.axis_aux:
             raise ValueError("axis_hint needs axis_aux (it is computed from the predicted axes)")
         for name in ("yaw_relative", "yaw_hint_anchor"):
@@ -232,6 +241,7 @@ POLICY_RULES = {
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
     "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
+    "axis_objects": ("bool", None),
     "yaw_relative": ("bool", None), "yaw_hint_anchor": ("bool", None),
     "reassignment": ("choice", SCHEMES), "grounding": ("choice", ("",) + GROUNDINGS),
 }
@@ -364,6 +374,22 @@ def _gripper_yaw(state_raw: torch.Tensor) -> torch.Tensor:
     return c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
 
+def _point_loss(pred, s_raw, focus_xy, focus_near: float, device):
+    """Half the squared error per point of predicted points ``pred`` ``(B, 4)`` (object,
+    destination; units of ``FOCUS_SCALE`` m) against ``focus_xy`` ``(B, 2, 2)`` metres: a plain
+    mean, or with ``focus_near`` > 0 weighted per point by ``min(1, |point - gripper xy| /
+    focus_near)`` (gripper xy = ``s_raw[:, :2]``, the raw state (B, 6)): a readout that tracks the
+    gripper is right at the points the gripper is at, so those points give it little credit."""
+    B = s_raw.shape[0]
+    tgt = _tensor(focus_xy, "focus_xy").to(device).reshape(B, 2, 2) / FOCUS_SCALE
+    se = ((pred.reshape(B, 2, 2) - tgt) ** 2).sum(-1)                        # (B, 2)
+    if focus_near > 0:
+        d = (tgt - s_raw[:, None, :2] / FOCUS_SCALE).norm(dim=-1) * FOCUS_SCALE
+        w = (d / focus_near).clamp(max=1.0)
+        return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
+    return se.mean() / 2
+
+
 def yaw_hints(axes: torch.Tensor, state_raw: torch.Tensor) -> torch.Tensor:
     """The gripper yaws two predicted long axes imply (``axis_hint``, beyond the paper).
 
@@ -422,7 +448,8 @@ class Policy(nn.Module):
         kp_rep = f"{2 * K}xreg" + (f" + {K}xR1" if c.grounding == "fused" else "") if c.variant == "equivla" else f"{K}xR1"
         # axis_aux appends the predicted long-axis orientations of the object and destination
         # (two rho_2 vectors, AXIS_REP) to the keypoints
-        kp_rep += f" + {AXIS_REP}" if c.axis_aux else ""
+        # (axis_objects: after the two pools' positions, 2xR1)
+        kp_rep += (f" + {AXIS_POOL_REP}" if c.axis_objects else "") + (f" + {AXIS_REP}" if c.axis_aux else "")
         self.keypoint_rep = Rep(kp_rep, self.u) if K else None
         # what the action head's state token receives: the keypoints, and with focus_relative the
         # two predicted focus points relative to the gripper (2 more rho_1 vectors)
@@ -450,8 +477,15 @@ class Policy(nn.Module):
         # axis_aux: K attention-pooled token features -> two rho_2 vectors; equivariant for
         # EquiVLA (pooled regular fields: invariant attention weights permute with the tokens)
         # (axis_attention > 0: its own attention channels over the same tokens instead)
-        self.axis_head = self.axis_keypoints = None
-        if c.axis_aux:
+        self.axis_head = self.axis_keypoints = self.axis_scale = None
+        if c.axis_objects:
+            # one pool per named object; ONE map (regular fields -> 1xR2, or Dc -> 2) for both pools;
+            # axis_scale (an invariant scalar) maps a pool's unit-grid position to FOCUS_SCALE units
+            self.axis_keypoints = SpatialKeypoints(Dc, 2, n)
+            self.axis_head = (EquivariantLinear(Rep.regular(self.u, c.fields), Rep("1xR2", self.u))
+                              if c.variant == "equivla" else nn.Linear(Dc, 2))
+            self.axis_scale = nn.Parameter(torch.ones(()))
+        elif c.axis_aux:
             Ka = c.axis_attention or K
             if c.axis_attention:
                 self.axis_keypoints = SpatialKeypoints(Dc, Ka, n)
@@ -554,10 +588,8 @@ class Policy(nn.Module):
             if self.ground_keypoints is not None:
                 w = self.ground_keypoints.weights(grounded)  # (B, N, K) invariant logits: permute with tau(g)
                 extra = torch.cat([extra, self.ground_keypoints.points(w)], dim=-1)
-                if self.axis_head is not None:  # K pooled regular fields (B, K * C * u) -> 2 x rho_2
-                    if self.axis_keypoints is not None:
-                        w = self.axis_keypoints.weights(grounded)
-                    extra = torch.cat([extra, self.axis_head(torch.einsum("bnk,bnf->bkf", w, eq).flatten(1))], -1)
+                if self.axis_head is not None:
+                    extra = torch.cat([extra, self.axis_readout(w, grounded, eq)], -1)
             if self.config.context_pos:
                 eq = eq + self.ctx_pos(self._pos_feats)[None]
             return eq, None, inv, valid, extra
@@ -568,14 +600,37 @@ class Policy(nn.Module):
             w = self.keypoint_head.weights(z[:, :N])  # (B, N, K)
             extra = self.keypoint_head.points(w)
             if self.axis_head is not None:
-                if self.axis_keypoints is not None:
-                    w = self.axis_keypoints.weights(z[:, :N])
-                extra = torch.cat([extra, self.axis_head(torch.einsum("bnk,bnf->bkf", w, z[:, :N]).flatten(1))], -1)
+                extra = torch.cat([extra, self.axis_readout(w, z[:, :N], z[:, :N])], -1)
         if self.config.context_pos:
             z = torch.cat([z[:, :N] + self.ctx_pos(self._pos_feats)[None], z[:, N:]], dim=1)
         nv = N + features["wrist"].shape[1]
         valid = torch.cat([torch.ones(B, nv, dtype=torch.bool, device=dev), mask], 1)
         return z, valid, None, None, extra
+
+    def axis_readout(self, w, logits_tokens, feats):
+        """The long-axis readout (``axis_aux``) appended to the keypoints.
+
+        ``w`` ``(B, N, K)`` the keypoints' attention, ``logits_tokens`` ``(B, N, Dc)`` the tokens
+        the readout's own attention reads (EquiVLA: the fused rows, invariant, permuted by
+        tau(g)), ``feats`` ``(B, N, F)`` the tokens it pools (EquiVLA: ``(B, N, C*u)`` regular
+        fields).  Pooling with invariant weights commutes with the token permutation, so a pooled
+        regular field is a regular field and an equivariant map of it is exact where tau is.
+
+        * default: the K pools (or ``axis_attention`` pools) concatenated, one map -> 2 x rho_2
+          (``AXIS_REP``, object then destination) ``(B, 4)``;
+        * ``axis_objects``: two pools ``w_j`` (object, destination), their positions
+          ``p_j = sum_i w_ij pos_i`` (rho_1, unit-grid coordinates) and one *shared* map
+          ``a_j = L(sum_i w_ij f_i)`` (regular fields -> rho_2) per pool: ``(B, 8)`` laid out
+          ``[p_obj, p_dest, a_obj, a_dest]`` (``AXIS_POOL_REP + AXIS_REP``).  The positions are
+          trained towards the focus points (:meth:`_axis_pool_loss`), so each pool sits on its
+          object, and the map learned on the destination (which the gripper never covers) is the
+          one that reads the object to move."""
+        if self.axis_keypoints is not None:
+            w = self.axis_keypoints.weights(logits_tokens)
+        pooled = torch.einsum("bnk,bnf->bkf", w, feats)                 # (B, K, F)
+        if not self.config.axis_objects:
+            return self.axis_head(pooled.flatten(1))
+        return torch.cat([self.axis_keypoints.points(w), self.axis_head(pooled).flatten(1)], -1)
 
     def _features_from(self, batch: dict, B: int) -> dict:
         if "features" in batch and batch["features"] is not None:
@@ -665,6 +720,7 @@ class Policy(nn.Module):
         an = self.yaw_to_head(self.action_norm.normalize(a), self.yaw_anchor(s_raw, extra))
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         axis = self._axis_loss(kp, batch.get("focus_axis"), an.device, s_raw, axis_near)
+        pool = self._axis_pool_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         # the EquiActor reads the B contexts once for the n samples of each (context_repeats);
         # the baseline DiT gets every context row repeated
         shared = isinstance(self.actor, EquiActor)
@@ -685,6 +741,9 @@ class Policy(nn.Module):
         if axis is not None:
             info["axis_loss"] = float(axis.detach())
             loss = loss + focus_weight * axis
+        if pool is not None:
+            info["axis_pool_loss"] = float(pool.detach())
+            loss = loss + focus_weight * pool
         return loss, info
 
     def _axis_loss(self, kp, focus_axis, device, s_raw=None, axis_near: float = 0.0):
@@ -715,24 +774,21 @@ class Policy(nn.Module):
         return (se * ok).sum() / (2 * ok.sum()).clamp_min(1)
 
     def _focus_loss(self, kp, s_raw, focus_xy, focus_near: float, device):
-        """The focus head's auxiliary loss (``None`` without a focus head or ``focus_xy``): half the
-        squared error per point of its (B, 2, 2) prediction from the keypoints ``kp`` against
-        ``focus_xy`` (B, 2, 2) metres, in units of ``FOCUS_SCALE``; a plain mean, or with
-        ``focus_near`` > 0 weighted per point by ``min(1, |point - gripper xy| / focus_near)``
-        (gripper xy = ``s_raw[:, :2]``, the raw state (B, 6))."""
+        """The focus head's auxiliary loss (``None`` without a focus head or ``focus_xy``): its
+        (B, 2, 2) prediction from the keypoints ``kp`` against ``focus_xy`` (B, 2, 2) metres, in
+        units of ``FOCUS_SCALE`` (:func:`_point_loss`)."""
         if self.focus_head is None or focus_xy is None:
             return None
-        B = s_raw.shape[0]
-        # rows (object, destination) of focus_xy, in units of FOCUS_SCALE metres
-        tgt = _tensor(focus_xy, "focus_xy").to(device).reshape(B, 2, 2) / FOCUS_SCALE
-        se = ((self.focus_head(kp).reshape(B, 2, 2) - tgt) ** 2).sum(-1)       # (B, 2)
-        if focus_near > 0:
-            # down-weight points the gripper is at (a readout that tracks the gripper is right
-            # there anyway): weight min(1, distance / focus_near) per point
-            d = (tgt - s_raw[:, None, :2] / FOCUS_SCALE).norm(dim=-1) * FOCUS_SCALE
-            w = (d / focus_near).clamp(max=1.0)
-            return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
-        return se.mean() / 2
+        return _point_loss(self.focus_head(kp), s_raw, focus_xy, focus_near, device)
+
+    def _axis_pool_loss(self, kp, s_raw, focus_xy, focus_near: float, device):
+        """``axis_objects``' pool loss (``None`` without it or ``focus_xy``): the two pools'
+        positions (``kp[:, -8:-4]``, unit-grid coordinates) times the learned invariant
+        ``axis_scale`` against ``focus_xy``, weighted as :meth:`_focus_loss` (:func:`_point_loss`).
+        A scalar times a rho_1 vector is rho_1, so the loss is invariant under every g."""
+        if self.axis_scale is None or focus_xy is None:
+            return None
+        return _point_loss(self.axis_scale * kp[:, -8:-4], s_raw, focus_xy, focus_near, device)
 
     def _flow_error(self, v, an, eps, action_pad, n: int):
         """Mean squared error of the velocity ``v`` (B*n, H, A) against the flow target
