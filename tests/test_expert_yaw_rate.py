@@ -3,8 +3,8 @@
 With the env's limit (``MAX_DYAW``, the default) the expert is on the object's axis within 1-4
 steps of the start, so almost no demonstration frame shows the gripper off it.  A smaller rate
 spreads the turn over the approach.  Tests: the turn per step is bounded and the episodes still
-succeed; the default is the old expert exactly; the expert stays equivariant; collections
-record the rate and are never resumed (or trained on) with another."""
+succeed; the default is the old expert exactly; the expert stays equivariant; train.py never
+trains on a collection of another rate (recording and resuming: test_collection_settings)."""
 import math
 
 import numpy as np
@@ -12,7 +12,7 @@ import pytest
 
 import sim
 from scenes import assert_absolute_actions_rotate
-from sim.data import DatasetError, read_index
+from sim.data import read_index
 from sim.env import MAX_DYAW
 from sim.experts import check_yaw_rate
 
@@ -61,21 +61,6 @@ def test_a_slow_expert_is_equivariant(theta):
 def test_bad_rates_are_refused(bad):
     with pytest.raises(ValueError, match="yaw_rate"):
         check_yaw_rate(bad)
-
-
-def test_collections_record_the_rate_and_refuse_another(tmp_path):
-    root = tmp_path / "align-absolute"
-    s = sim.collect.collect("align", 1, root, control="absolute", workers=1, progress=False, yaw_rate=0.1)
-    assert s["demos"] == 1 and read_index(root)["expert_yaw_rate"] == 0.1
-    with pytest.raises(DatasetError, match="expert_yaw_rate"):
-        sim.collect.collect("align", 2, root, control="absolute", workers=1, progress=False)
-    plain = tmp_path / "plain"
-    sim.collect.collect("align", 1, plain, control="absolute", workers=1, progress=False)
-    assert "expert_yaw_rate" not in read_index(plain)
-    with pytest.raises(DatasetError, match="expert_yaw_rate"):
-        sim.collect.collect("align", 2, plain, control="absolute", workers=1, progress=False, yaw_rate=0.2)
-    with pytest.raises(ValueError, match="yaw_rate"):
-        sim.collect.collect("align", 1, tmp_path / "x", yaw_rate=2.0)
 
 
 def test_train_refuses_a_dataset_of_another_rate(tmp_path):

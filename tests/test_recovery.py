@@ -11,7 +11,6 @@ import pytest
 import sim
 from scenes import assert_absolute_actions_rotate
 from sim import scene as S
-from sim.data import DatasetError, DemoDataset, read_index
 from sim.env import rot2
 from sim.experts import MISS_OFFSET
 
@@ -54,25 +53,6 @@ def test_recovery_demonstrations_are_equivariant(theta):
     assert a0["start"] == a1["start"]
     n = min(20, a0["length"], a1["length"])
     assert_absolute_actions_rotate(a0["actions_absolute"][:n], a1["actions_absolute"][:n], theta)
-
-
-def test_recovery_dataset_is_recorded_and_never_mixed(tmp_path):
-    root = tmp_path / "place-absolute-recovery"
-    s = sim.collect.collect("place", 2, root, control="absolute", workers=1, progress=False, recovery=True,
-                            seed_start=sim.RECOVERY_SEED_BASE)
-    assert s["demos"] == 2
-    assert read_index(root)["recovery"] is True
-    ds = DemoDataset([str(root)], horizon=4)
-    assert len(ds) > 0
-    with pytest.raises(DatasetError, match="recovery"):
-        sim.collect.collect("place", 3, root, control="absolute", workers=1, progress=False)
-    plain = tmp_path / "place-absolute"
-    sim.collect.collect("place", 1, plain, control="absolute", workers=1, progress=False)
-    assert "recovery" not in read_index(plain)
-    with pytest.raises(DatasetError, match="recovery"):
-        sim.collect.collect("place", 2, plain, control="absolute", workers=1, progress=False, recovery=True)
-    with pytest.raises(ValueError, match="recovery"):
-        sim.collect.collect("place", 1, tmp_path / "x", recovery="yes")
 
 
 def test_train_config_checks_recovery_episodes():
