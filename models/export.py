@@ -65,9 +65,10 @@ class PolicyProgram(nn.Module):
 
     def __init__(self, policy):
         super().__init__()
-        if policy.config.focus_oracle:
-            raise ValueError("a focus_oracle policy reads privileged simulator state (focus_xy); it is a diagnostic "
-                             "and is not exported")
+        for name, key in (("focus_oracle", "focus_xy"), ("axis_oracle", "focus_axis")):
+            if getattr(policy.config, name):
+                raise ValueError(f"a {name} policy reads privileged simulator state ({key}); it is a diagnostic "
+                                 f"and is not exported")
         self.policy = policy
 
     def forward(self, top, wrist, state, lang_ids, lang_mask, noise):

@@ -123,6 +123,9 @@ class PolicyConfig:
     focus_aux: bool = config_field(True, "auxiliary loss: keypoints -> xy of the named object and destination (needs keypoints)")
     focus_relative: bool = config_field(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
     focus_oracle: bool = config_field(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
+    axis_oracle: bool = config_field(False, "diagnostic, with axis_aux: the action head gets the TRUE long axes "
+                                     "(focus_axis, NaN rows as 0) in place of the predicted ones, and the axis hints "
+                                     "computed from them (privileged; eval passes them too)")
     axis_aux: bool = config_field(False, "beyond the paper: read the long-axis orientation (rho_2) of the named object and "
                                   "destination from the token features pooled by the keypoints' attention, train it "
                                   "against (cos 2 yaw, sin 2 yaw) (sim.data.focus_axis) and feed it to the action head "
@@ -181,6 +184,8 @@ class PolicyConfig:
             raise ValueError("axis_aux needs keypoints > 0 (it pools the tokens with the keypoints' attention)")
         if self.axis_attention and not self.axis_aux:
             raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
+        if self.axis_oracle and not self.axis_aux:
+            raise ValueError("axis_oracle needs axis_aux (it replaces the predicted axes)")
         if self.axis_objects and not self.axis_aux:
             raise ValueError("axis_objects needs axis_aux (it is a design of the axis readout)")
         if self.axis_objects and self.axis_attention:
@@ -240,6 +245,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
+    "axis_oracle": ("bool", None),
     "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
     "axis_objects": ("bool", None),
     "yaw_relative": ("bool", None), "yaw_hint_anchor": ("bool", None),
@@ -650,7 +656,7 @@ class Policy(nn.Module):
             raise ValueError(f"state batch {s.shape[0]} != {B}")
         return s.to(self._top_mask.device)
 
-    def head_extra(self, keypoints, state_raw, focus_xy=None):
+    def head_extra(self, keypoints, state_raw, focus_xy=None, focus_axis=None):
         """The action head's extra features: ``keypoints`` ``(B, keypoint_rep.dim)``, and with
         ``focus_relative`` also ``focus_head(keypoints) - gripper xy`` (object and destination
         relative to the gripper, in ``FOCUS_SCALE`` m: two rho_1 vectors, so equivariant when
@@ -658,9 +664,17 @@ class Policy(nn.Module):
         ``focus_oracle`` the true ``focus_xy`` ``(B, 2, 2)`` (metres, privileged: the env's
         ``info["focus_xy"]``) replaces the prediction -- an upper-bound diagnostic only.  With
         ``axis_hint`` also :func:`yaw_hints` of the predicted axes (the last ``AXIS_REP`` entries of
-        the keypoints) and the gripper's yaw (``HINT_REP``)."""
+        the keypoints) and the gripper's yaw (``HINT_REP``).  With ``axis_oracle`` the true
+        ``focus_axis`` ``(B, 2, 2)`` (privileged: the env's ``info["focus_axis"]``; undefined rows
+        NaN, fed as 0) replaces those axes -- an upper-bound diagnostic only."""
         if keypoints is None:
             return keypoints
+        if self.config.axis_oracle:
+            if focus_axis is None:
+                raise ValueError("an axis_oracle policy needs the true 'focus_axis' (B, 2, 2) in its batch/observation")
+            fa = focus_axis if isinstance(focus_axis, torch.Tensor) else torch.as_tensor(np.asarray(focus_axis, np.float32))
+            true = torch.nan_to_num(fa.float()).to(keypoints.device).reshape(-1, 4)
+            keypoints = torch.cat([keypoints[:, :-4], true], -1)
         B, parts = keypoints.shape[0], [keypoints]
         if self.config.focus_relative:
             if self.config.focus_oracle:
@@ -716,7 +730,7 @@ class Policy(nn.Module):
         s = self.state_norm.normalize(s_raw)
         feats = self._features_from(batch, B)
         ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
-        extra = self.head_extra(kp, s_raw, batch.get("focus_xy"))
+        extra = self.head_extra(kp, s_raw, batch.get("focus_xy"), batch.get("focus_axis"))
         an = self.yaw_to_head(self.action_norm.normalize(a), self.yaw_anchor(s_raw, extra))
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         axis = self._axis_loss(kp, batch.get("focus_axis"), an.device, s_raw, axis_near)
@@ -815,7 +829,7 @@ class Policy(nn.Module):
         B = s.shape[0]
         feats = features if features is not None else self._features_from(obs, B)
         ctx, cmask, inv, imask, kp = self.context(feats, obs["instruction"], B)
-        extra = self.head_extra(kp, s, obs.get("focus_xy"))
+        extra = self.head_extra(kp, s, obs.get("focus_xy"), obs.get("focus_axis"))
         ctx, cmask = self.actor.prepare_context(ctx, cmask, inv, imask)
         sn = self.state_norm.normalize(s)
         H, A = self.config.horizon, self.action_dim
@@ -932,7 +946,7 @@ class Policy(nn.Module):
     @property
     def privileged_keys(self) -> tuple[str, ...]:
         """Simulator ``info`` keys a rollout must pass in the batch (only the oracle diagnostic)."""
-        return ("focus_xy",) if self.config.focus_oracle else ()
+        return (("focus_xy",) if self.config.focus_oracle else ()) + (("focus_axis",) if self.config.axis_oracle else ())
 
     def rotate_observation(self, obs: dict, g: int) -> dict:
         """``g . o``: top image rotated by g (exact rot90 for multiples of 90 degrees), state by

@@ -607,6 +607,15 @@ class TabletopEnv(gym.Env):
         pos, _ = self.object_poses()
         return pos[[self.spec_task.mover, self.spec_task.dest], :2].astype(np.float32)
 
+    def focus_axis(self, yaw=None) -> np.ndarray:
+        """(2, 2) float32: ``(cos 2 yaw, sin 2 yaw)`` of the object to move and of its destination
+        (rows rho_2; NaN for kinds without a long axis) -- :func:`sim.data.focus_axis`, the
+        training targets, of this scene.  ``yaw`` (K,) the objects' yaws (default: read them)."""
+        from .data import focus_axis
+        if yaw is None:
+            yaw = self.object_poses()[1]
+        return focus_axis(np.asarray(yaw, np.float32)[None], [self.task], np.zeros(1, np.int64))[0]
+
     # ------------------------------------------------------------------ obs / info / render
     def _new_renderer(self, height: int, width: int) -> mujoco.Renderer:
         """A renderer of ``height x width`` px; the model's offscreen buffer (640 x 480 by
@@ -651,7 +660,7 @@ class TabletopEnv(gym.Env):
             "object_pos": pos.astype(np.float32), "object_yaw": yaw.astype(np.float32),
             "object_names": tuple(f"obj{i}" for i in range(len(self._obj_body))),
             "object_kinds": tuple(self.spec_task.kinds), "object_colors": tuple(self._colors),
-            "focus_xy": self.focus_xy(), "success": bool(success),
+            "focus_xy": self.focus_xy(), "focus_axis": self.focus_axis(yaw), "success": bool(success),
             "physics_error": bool(self._physics_error),
             "executed_relative": self._last_exec[0].copy(),
             "executed_absolute": self._last_exec[1].copy(),

@@ -5,7 +5,7 @@ destination), reads each pooled field with the *same* equivariant map (regular -
 hands the pools' positions (rho_1) to the keypoints; the positions are trained towards the
 focus points.  Every part must be equivariant: the map for every element of every C_u, the
 whole policy exactly on C_4 and on the quarter turns of C_8 (rendered scenes), the pool loss
-invariant.
+invariant.  Also the upper-bound diagnostic ``axis_oracle`` (the true axes, privileged).
 """
 import math
 
@@ -168,3 +168,41 @@ def test_axis_objects_policy_saves_and_loads(tmp_path):
     obs = _obs(B=2)
     noise = torch.randn(2, *p.chunk_shape)
     torch.testing.assert_close(q.predict_action_chunk(obs, noise=noise), p.predict_action_chunk(obs, noise=noise))
+
+
+# ----------------------------------------------------------------------------- axis oracle (diagnostic)
+def test_env_info_carries_the_training_targets_focus_axis():
+    import numpy as np
+    from sim.data import focus_axis
+    from sim.env import TabletopEnv
+    for task, defined in (("align", True), ("place", False)):
+        env = TabletopEnv(task, control="absolute", image_size=32)
+        _, info = env.reset(seed=3)
+        expect = focus_axis(info["object_yaw"][None], [task], np.zeros(1, np.int64))[0]
+        np.testing.assert_array_equal(info["focus_axis"], expect)
+        assert info["focus_axis"].shape == (2, 2) and np.isfinite(info["focus_axis"]).all() == defined
+        env.close()
+
+
+def test_axis_oracle_feeds_the_true_axes_and_is_refused_where_privileged_state_is_absent():
+    from models.export import PolicyProgram
+    p = _policy(4, control="absolute", axis_aux=True, axis_hint=True, axis_oracle=True)
+    assert p.privileged_keys == ("focus_axis",)
+    obs = _obs(B=2)
+    true = torch.tensor([[[1.0, 0.0], [float("nan")] * 2], [[0.6, 0.8], [0.0, 1.0]]])
+    noise = torch.randn(2, *p.chunk_shape)
+    a = p.predict_action_chunk(dict(obs, focus_axis=true), noise=noise)
+    b = p.predict_action_chunk(dict(obs, focus_axis=-true), noise=noise)
+    assert torch.isfinite(a).all() and not torch.allclose(a, b)        # the head reads the true axes
+    kp = torch.randn(2, p.keypoint_rep.dim)
+    extra = p.head_extra(kp, obs["state"], focus_axis=true)
+    torch.testing.assert_close(extra[:, p.keypoint_rep.dim - 4:p.keypoint_rep.dim], torch.nan_to_num(true).reshape(2, 4))
+    with pytest.raises(ValueError, match="focus_axis"):
+        p.predict_action_chunk(obs, noise=noise)
+    with pytest.raises(ValueError, match="axis_oracle"):
+        PolicyProgram(p)
+    with pytest.raises(ValueError, match="axis_oracle needs axis_aux"):
+        PolicyConfig(axis_oracle=True)
+    loss, info = p(dict(obs, focus_axis=true, actions=torch.randn(2, 4, p.action_dim) * 0.1,
+                        focus_xy=torch.randn(2, 2, 2) * 0.1))
+    assert math.isfinite(float(loss.detach())) and info["axis_loss"] > 0       # the axis head still trains
