@@ -609,12 +609,13 @@ class TabletopEnv(gym.Env):
 
     def focus_axis(self, yaw=None) -> np.ndarray:
         """(2, 2) float32: ``(cos 2 yaw, sin 2 yaw)`` of the object to move and of its destination
-        (rows rho_2; NaN for kinds without a long axis) -- :func:`sim.data.focus_axis`, the
-        training targets, of this scene.  ``yaw`` (K,) the objects' yaws (default: read them)."""
+        (rows rho_2) -- :func:`sim.data.focus_axis`, the training targets, of this scene -- with the
+        rows of kinds without a long axis (NaN there) as the zero vector (no axis; NaN would make
+        equal infos unequal).  ``yaw`` (K,) the objects' yaws (default: read them)."""
         from .data import focus_axis
         if yaw is None:
             yaw = self.object_poses()[1]
-        return focus_axis(np.asarray(yaw, np.float32)[None], [self.task], np.zeros(1, np.int64))[0]
+        return np.nan_to_num(focus_axis(np.asarray(yaw, np.float32)[None], [self.task], np.zeros(1, np.int64))[0])
 
     # ------------------------------------------------------------------ obs / info / render
     def _new_renderer(self, height: int, width: int) -> mujoco.Renderer:

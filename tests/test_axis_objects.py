@@ -179,8 +179,9 @@ def test_env_info_carries_the_training_targets_focus_axis():
         env = TabletopEnv(task, control="absolute", image_size=32)
         _, info = env.reset(seed=3)
         expect = focus_axis(info["object_yaw"][None], [task], np.zeros(1, np.int64))[0]
-        np.testing.assert_array_equal(info["focus_axis"], expect)
-        assert info["focus_axis"].shape == (2, 2) and np.isfinite(info["focus_axis"]).all() == defined
+        np.testing.assert_array_equal(info["focus_axis"], np.nan_to_num(expect))   # undefined rows: 0
+        assert info["focus_axis"].shape == (2, 2) and np.isfinite(expect).all() == defined
+        assert (np.abs(info["focus_axis"]).sum(-1) > 0.99).all() == defined
         env.close()
 
 
