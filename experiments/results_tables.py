@@ -219,6 +219,10 @@ VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recip
                    ("grounded-axis-hint-near", "-validation", "the same + `--axis-near 20`"),
                    ("grounded-axis-hint-near-slow", "-validation", "the same + `--axis-near 20`, experts turning "
                                                                    "at most 0.1 rad per step (`--expert-yaw-rate 0.1`)"),
+                   ("grounded-axis-hint-objects", "-validation", "the same + one axis pool per named object, "
+                                                                 "one shared axis map (`--axis-objects`)"),
+                   ("grounded-axis-hint-oracle", "-validation", "diagnostic: the same with the TRUE long axes "
+                                                                "(`--axis-oracle`, privileged; an upper bound)"),
                    ("grounded-axis-hint", "-validation-n4", "the current recipe, re-planning every 4 steps "
                                                             "(`eval.py --n-action-steps 4`; trained with 8)"))
 
