@@ -295,6 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed-base", type=_int_at_least(0), default=None,
                        help="first scene seed (default sim.EVAL_SEED_BASE; 0 replays the demonstrations' scenes, "
                             "a diagnostic)")
+        p.add_argument("--axis-oracle", action="store_true",
+                       help="diagnostic: give the action head the TRUE long axes (privileged simulator state) in "
+                            "place of the predicted ones (runs trained with --axis-aux; an upper bound)")
         p.add_argument("--instruction", default=None,
                        help="language ablation: show the policy this text instead of each episode's instruction")
 
@@ -371,6 +374,10 @@ def main(argv=None):
         n = getattr(a, "n_action_steps", None)
         if n is not None and n > pol.config.horizon:
             ap.error(f"--n-action-steps {n} exceeds the horizon {pol.config.horizon} of {run}")
+        if getattr(a, "axis_oracle", False):
+            if not pol.config.axis_aux:
+                ap.error(f"--axis-oracle needs a run trained with --axis-aux; {run} has no axis readout")
+            pol.config.axis_oracle = True
     a.fn(a)
 
 

@@ -15,7 +15,7 @@
 #   QUEUE=tasks-near bash experiments/reproduce.sh    # only table 1b's --axis-near rows (two queues)
 #   QUEUE=tasks-slow bash experiments/reproduce.sh    # only table 1b's slow-turning-expert rows (two queues)
 #   QUEUE=tasks-objects bash experiments/reproduce.sh # only table 1b's --axis-objects rows (two queues)
-#   QUEUE=tasks-oracle bash experiments/reproduce.sh  # only the true-axes upper bound (--axis-oracle; two queues)
+#   QUEUE=tasks-teacher bash experiments/reproduce.sh # only table 1b's --axis-teacher rows and their true-axes bound
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -199,13 +199,15 @@ tasks_new_objects() {  # tasks_new_objects SEED...: the new EquiVLA with one axi
       --seed-base 900000
   done
 }
-tasks_new_oracle() {  # tasks_new_oracle SEED...: diagnostic upper bound, the action head given the TRUE long axes (--axis-oracle)
+tasks_new_teacher() {  # tasks_new_teacher SEED...: the head trained on hints from the true axes (--axis-teacher); evaluated as deployed and with the true axes (eval.py --axis-oracle, an upper bound)
   local s r
   for s in "$@"; do
-    r=runs/all-grounded-axis-hint-oracle-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --axis-oracle || return 1
-    result "$R/success-all-grounded-axis-hint-oracle-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+    r=runs/all-grounded-axis-hint-teacher-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE --axis-teacher || return 1
+    result "$R/success-all-grounded-axis-hint-teacher-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
       --seed-base 900000
+    result "$R/success-all-grounded-axis-hint-teacher-s$s-validation-oracle.json" success --run $r --episodes 50 \
+      --workers 1 --seed-base 900000 --axis-oracle
   done
 }
 tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
@@ -326,7 +328,7 @@ case "${QUEUE:-all}" in
   tasks-anchor) tasks_new_anchor 0 & tasks_new_anchor 1 & wait ;;
   tasks-near) tasks_new_axis_near 0 & tasks_new_axis_near 1 & wait ;;
   tasks-slow) tasks_new_slow 0 & tasks_new_slow 1 & wait ;;
-  tasks-oracle) tasks_new_oracle 0 & tasks_new_oracle 1 & wait ;;
+  tasks-teacher) tasks_new_teacher 0 & tasks_new_teacher 1 & wait; axis_first_frames all-grounded-axis-hint-teacher-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -334,7 +336,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-oracle, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

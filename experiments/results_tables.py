@@ -221,8 +221,11 @@ VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recip
                                                                    "at most 0.1 rad per step (`--expert-yaw-rate 0.1`)"),
                    ("grounded-axis-hint-objects", "-validation", "the same + one axis pool per named object, "
                                                                  "one shared axis map (`--axis-objects`)"),
-                   ("grounded-axis-hint-oracle", "-validation", "diagnostic: the same with the TRUE long axes "
-                                                                "(`--axis-oracle`, privileged; an upper bound)"),
+                   ("grounded-axis-hint-teacher", "-validation", "the same + the head trained on hints from the "
+                                                                 "true axes (`--axis-teacher`)"),
+                   ("grounded-axis-hint-teacher", "-validation-oracle", "diagnostic: `--axis-teacher` evaluated "
+                                                                        "with the TRUE axes (`eval.py --axis-oracle`, "
+                                                                        "privileged; an upper bound)"),
                    ("grounded-axis-hint", "-validation-n4", "the current recipe, re-planning every 4 steps "
                                                             "(`eval.py --n-action-steps 4`; trained with 8)"))
 

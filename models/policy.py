@@ -124,8 +124,13 @@ class PolicyConfig:
     focus_relative: bool = config_field(True, "the action head also gets those two points minus the gripper xy (needs focus-aux)")
     focus_oracle: bool = config_field(False, "diagnostic: use the TRUE points there (privileged; eval passes them too)")
     axis_oracle: bool = config_field(False, "diagnostic, with axis_aux: the action head gets the TRUE long axes "
-                                     "(focus_axis, NaN rows as 0) in place of the predicted ones, and the axis hints "
-                                     "computed from them (privileged; eval passes them too)")
+                                     "(focus_axis) where defined in place of the predicted ones, and the axis hints "
+                                     "computed from them, in training and evaluation (privileged; eval passes them; "
+                                     "eval.py --axis-oracle switches it on for any axis_aux run)")
+    axis_teacher: bool = config_field(False, "with axis_aux, beyond the paper: in training only, the action head gets "
+                                      "the long axes' training targets (focus_axis) where defined in place of the "
+                                      "predicted ones (and the hints computed from them), so it learns to follow a "
+                                      "right hint; at inference the predicted axes, as without it")
     axis_aux: bool = config_field(False, "beyond the paper: read the long-axis orientation (rho_2) of the named object and "
                                   "destination from the token features pooled by the keypoints' attention, train it "
                                   "against (cos 2 yaw, sin 2 yaw) (sim.data.focus_axis) and feed it to the action head "
@@ -184,8 +189,9 @@ class PolicyConfig:
             raise ValueError("axis_aux needs keypoints > 0 (it pools the tokens with the keypoints' attention)")
         if self.axis_attention and not self.axis_aux:
             raise ValueError("axis_attention needs axis_aux (it is the axis readout's own attention)")
-        if self.axis_oracle and not self.axis_aux:
-            raise ValueError("axis_oracle needs axis_aux (it replaces the predicted axes)")
+        for name in ("axis_oracle", "axis_teacher"):
+            if getattr(self, name) and not self.axis_aux:
+                raise ValueError(f"{name} needs axis_aux (it replaces the predicted axes)")
         if self.axis_objects and not self.axis_aux:
             raise ValueError("axis_objects needs axis_aux (it is a design of the axis readout)")
         if self.axis_objects and self.axis_attention:
@@ -245,7 +251,7 @@ POLICY_RULES = {
     "fa_subset": ("int", (0, None)), "beta_alpha": ("real", (1e-6, None)), "beta_beta": ("real", (1e-6, None)),
     "beta_s": ("real", (1e-6, 1.0)), "context_pos": ("bool", None), "keypoints": ("int", (0, None)),
     "focus_aux": ("bool", None), "focus_relative": ("bool", None), "focus_oracle": ("bool", None),
-    "axis_oracle": ("bool", None),
+    "axis_oracle": ("bool", None), "axis_teacher": ("bool", None),
     "axis_aux": ("bool", None), "axis_attention": ("int", (0, 64)), "axis_hint": ("bool", None),
     "axis_objects": ("bool", None),
     "yaw_relative": ("bool", None), "yaw_hint_anchor": ("bool", None),
@@ -664,16 +670,19 @@ class Policy(nn.Module):
         ``focus_oracle`` the true ``focus_xy`` ``(B, 2, 2)`` (metres, privileged: the env's
         ``info["focus_xy"]``) replaces the prediction -- an upper-bound diagnostic only.  With
         ``axis_hint`` also :func:`yaw_hints` of the predicted axes (the last ``AXIS_REP`` entries of
-        the keypoints) and the gripper's yaw (``HINT_REP``).  With ``axis_oracle`` the true
-        ``focus_axis`` ``(B, 2, 2)`` (privileged: the env's ``info["focus_axis"]``; undefined rows
-        NaN, fed as 0) replaces those axes -- an upper-bound diagnostic only."""
+        the keypoints) and the gripper's yaw (``HINT_REP``).  Given ``focus_axis`` ``(B, 2, 2)`` (the
+        true axes: the training targets with ``axis_teacher`` / ``axis_oracle``, the env's
+        ``info["focus_axis"]`` with ``axis_oracle``), its defined rows (finite, non-zero) replace
+        the predicted axes; an ``axis_oracle`` policy needs it."""
         if keypoints is None:
             return keypoints
-        if self.config.axis_oracle:
-            if focus_axis is None:
-                raise ValueError("an axis_oracle policy needs the true 'focus_axis' (B, 2, 2) in its batch/observation")
+        if self.config.axis_oracle and focus_axis is None:
+            raise ValueError("an axis_oracle policy needs the true 'focus_axis' (B, 2, 2) in its batch/observation")
+        if focus_axis is not None:
             fa = focus_axis if isinstance(focus_axis, torch.Tensor) else torch.as_tensor(np.asarray(focus_axis, np.float32))
-            true = torch.nan_to_num(fa.float()).to(keypoints.device).reshape(-1, 4)
+            fa = fa.float().to(keypoints.device).reshape(-1, 2, 2)
+            ok = (torch.isfinite(fa).all(-1) & (torch.nan_to_num(fa).abs().sum(-1) > 0))[..., None]   # (B, 2, 1)
+            true = torch.where(ok, torch.nan_to_num(fa), keypoints[:, -4:].reshape(-1, 2, 2)).reshape(-1, 4)
             keypoints = torch.cat([keypoints[:, :-4], true], -1)
         B, parts = keypoints.shape[0], [keypoints]
         if self.config.focus_relative:
@@ -730,7 +739,8 @@ class Policy(nn.Module):
         s = self.state_norm.normalize(s_raw)
         feats = self._features_from(batch, B)
         ctx, cmask, inv, imask, kp = self.context(feats, batch["instruction"], B)
-        extra = self.head_extra(kp, s_raw, batch.get("focus_xy"), batch.get("focus_axis"))
+        true_axes = batch.get("focus_axis") if (self.config.axis_teacher or self.config.axis_oracle) else None
+        extra = self.head_extra(kp, s_raw, batch.get("focus_xy"), true_axes)
         an = self.yaw_to_head(self.action_norm.normalize(a), self.yaw_anchor(s_raw, extra))
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         axis = self._axis_loss(kp, batch.get("focus_axis"), an.device, s_raw, axis_near)
@@ -829,7 +839,7 @@ class Policy(nn.Module):
         B = s.shape[0]
         feats = features if features is not None else self._features_from(obs, B)
         ctx, cmask, inv, imask, kp = self.context(feats, obs["instruction"], B)
-        extra = self.head_extra(kp, s, obs.get("focus_xy"), obs.get("focus_axis"))
+        extra = self.head_extra(kp, s, obs.get("focus_xy"), obs.get("focus_axis") if self.config.axis_oracle else None)
         ctx, cmask = self.actor.prepare_context(ctx, cmask, inv, imask)
         sn = self.state_norm.normalize(s)
         H, A = self.config.horizon, self.action_dim

@@ -197,7 +197,11 @@ def test_axis_oracle_feeds_the_true_axes_and_is_refused_where_privileged_state_i
     assert torch.isfinite(a).all() and not torch.allclose(a, b)        # the head reads the true axes
     kp = torch.randn(2, p.keypoint_rep.dim)
     extra = p.head_extra(kp, obs["state"], focus_axis=true)
-    torch.testing.assert_close(extra[:, p.keypoint_rep.dim - 4:p.keypoint_rep.dim], torch.nan_to_num(true).reshape(2, 4))
+    # defined rows replaced by the true axes, the undefined one (NaN) keeps the prediction
+    expect = torch.where(torch.isfinite(true), true, kp[:, -4:].reshape(2, 2, 2)).reshape(2, 4)
+    torch.testing.assert_close(extra[:, p.keypoint_rep.dim - 4:p.keypoint_rep.dim], expect)
+    zero = torch.where(torch.isfinite(true), true, torch.zeros(()))   # the env's undefined rows: zero vectors
+    torch.testing.assert_close(p.head_extra(kp, obs["state"], focus_axis=zero), extra)
     with pytest.raises(ValueError, match="focus_axis"):
         p.predict_action_chunk(obs, noise=noise)
     with pytest.raises(ValueError, match="axis_oracle"):
@@ -207,3 +211,33 @@ def test_axis_oracle_feeds_the_true_axes_and_is_refused_where_privileged_state_i
     loss, info = p(dict(obs, focus_axis=true, actions=torch.randn(2, 4, p.action_dim) * 0.1,
                         focus_xy=torch.randn(2, 2, 2) * 0.1))
     assert math.isfinite(float(loss.detach())) and info["axis_loss"] > 0       # the axis head still trains
+
+
+def test_axis_teacher_feeds_the_true_axes_in_training_only():
+    """``axis_teacher``: the loss's head sees the training targets where defined (the flow loss
+    changes with them), inference ignores any ``focus_axis`` (nothing privileged is read)."""
+    p = _policy(4, control="absolute", axis_aux=True, axis_hint=True, axis_teacher=True)
+    assert p.privileged_keys == ()
+    obs = _obs(B=2)
+    tgt = torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[0.6, 0.8], [float("nan")] * 2]])
+    batch = dict(obs, actions=torch.randn(2, 4, p.action_dim) * 0.1, focus_xy=torch.randn(2, 2, 2) * 0.1)
+    torch.manual_seed(3)
+    _, a = p(dict(batch, focus_axis=tgt))
+    torch.manual_seed(3)
+    _, b = p(dict(batch, focus_axis=-tgt))
+    assert a["loss"] != pytest.approx(b["loss"], rel=1e-6)            # the head read the targets
+    noise = torch.randn(2, *p.chunk_shape)
+    torch.testing.assert_close(p.predict_action_chunk(dict(obs, focus_axis=tgt), noise=noise),
+                               p.predict_action_chunk(obs, noise=noise))
+    with pytest.raises(ValueError, match="axis_teacher needs axis_aux"):
+        PolicyConfig(axis_teacher=True)
+
+
+def test_eval_axis_oracle_flag_needs_an_axis_run(tmp_path, capsys):
+    """``eval.py --axis-oracle`` on a run without an axis readout is refused before any episode."""
+    from scripts import load_script
+    p = _policy(4, control="absolute")
+    save_pretrained(p, tmp_path / "pol", extra={"run": {"tasks": "align", "start_radius": 0.1}})
+    with pytest.raises(SystemExit):
+        load_script("eval.py").main(["success", "--run", str(tmp_path / "pol"), "--episodes", "1", "--axis-oracle"])
+    assert "needs a run trained with --axis-aux" in capsys.readouterr().err
