@@ -16,6 +16,7 @@
 #   QUEUE=tasks-slow bash experiments/reproduce.sh    # only table 1b's slow-turning-expert rows (two queues)
 #   QUEUE=tasks-objects bash experiments/reproduce.sh # only table 1b's --axis-objects rows (two queues)
 #   QUEUE=tasks-teacher bash experiments/reproduce.sh # only table 1b's --axis-teacher rows and their true-axes bound
+#   QUEUE=tasks-teacher-anchor bash experiments/reproduce.sh # the same + --axis-objects --yaw-hint-anchor
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -199,17 +200,24 @@ tasks_new_objects() {  # tasks_new_objects SEED...: the new EquiVLA with one axi
       --seed-base 900000
   done
 }
-tasks_new_teacher() {  # tasks_new_teacher SEED...: the head trained on hints from the true axes (--axis-teacher); evaluated as deployed and with the true axes (eval.py --axis-oracle, an upper bound)
-  local s r
+teacher_runs() {  # teacher_runs NAME "FLAGS" SEED...: runs/all-grounded-axis-hint-NAME-sS trained with FLAGS; validation scenes as deployed and with the true axes (eval.py --axis-oracle, an upper bound), align failure modes of both
+  local name=$1 flags=$2 s r o; shift 2
   for s in "$@"; do
-    r=runs/all-grounded-axis-hint-teacher-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --axis-teacher || return 1
-    result "$R/success-all-grounded-axis-hint-teacher-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
-      --seed-base 900000
-    result "$R/success-all-grounded-axis-hint-teacher-s$s-validation-oracle.json" success --run $r --episodes 50 \
-      --workers 1 --seed-base 900000 --axis-oracle
+    r=runs/all-grounded-axis-hint-$name-s$s
+    COMMON="" train $r --seed $s $NEW_RECIPE $flags || return 1
+    for o in "" "--axis-oracle"; do
+      result "$R/success-all-grounded-axis-hint-$name-s$s-validation${o:+-oracle}.json" success --run $r --episodes 50 \
+        --workers 1 --seed-base 900000 $o
+      f="$R/failures-all-grounded-axis-hint-$name-s$s-align${o:+-oracle}.jsonl"
+      [ -s "$f" ] || { python3 -m experiments.diagnostics.failure_modes --run $r --task align --episodes 50 \
+        --seed-base 900000 $o > "$f.tmp" && mv "$f.tmp" "$f"; }
+    done
   done
 }
+# the head trained on hints from the true axes (--axis-teacher)
+tasks_new_teacher() { teacher_runs teacher "--axis-teacher" "$@"; }
+# the same with per-object axis pools and the yaw as a turn from the hint's
+tasks_new_teacher_anchor() { teacher_runs objects-teacher-anchor "--axis-objects --axis-teacher --yaw-hint-anchor" "$@"; }
 tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
   local s v r
   for s in "$@"; do
@@ -329,6 +337,8 @@ case "${QUEUE:-all}" in
   tasks-near) tasks_new_axis_near 0 & tasks_new_axis_near 1 & wait ;;
   tasks-slow) tasks_new_slow 0 & tasks_new_slow 1 & wait ;;
   tasks-teacher) tasks_new_teacher 0 & tasks_new_teacher 1 & wait; axis_first_frames all-grounded-axis-hint-teacher-s{0,1} ;;
+  tasks-teacher-anchor) tasks_new_teacher_anchor 0 & tasks_new_teacher_anchor 1 & wait
+    axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -336,7 +346,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

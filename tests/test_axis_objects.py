@@ -241,3 +241,16 @@ def test_eval_axis_oracle_flag_needs_an_axis_run(tmp_path, capsys):
     with pytest.raises(SystemExit):
         load_script("eval.py").main(["success", "--run", str(tmp_path / "pol"), "--episodes", "1", "--axis-oracle"])
     assert "needs a run trained with --axis-aux" in capsys.readouterr().err
+
+
+def test_objects_teacher_anchor_combination_c4_exact_and_trains():
+    p = _policy(4, control="absolute", axis_aux=True, axis_hint=True, axis_objects=True, axis_teacher=True,
+                yaw_hint_anchor=True)
+    r = epsilon_eq(p, _obs())
+    assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
+    obs = _obs(B=2)
+    batch = dict(obs, actions=torch.randn(2, 4, p.action_dim) * 0.1, focus_xy=torch.randn(2, 2, 2) * 0.1,
+                 focus_axis=torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[0.6, 0.8], [float("nan")] * 2]]))
+    loss, info = p(batch)
+    loss.backward()
+    assert math.isfinite(info["loss"]) and info["axis_pool_loss"] > 0

@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed-base", type=int, default=sim.EVAL_SEED_BASE, help="first scene seed")
     ap.add_argument("--task", default=None, help="task (default: the run's first)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the policy's flow noise (eval.py --seed)")
+    ap.add_argument("--axis-oracle", action="store_true",
+                    help="give the action head the TRUE long axes, as eval.py --axis-oracle (an upper bound)")
     return ap
 
 
@@ -131,6 +133,10 @@ def main(argv=None):
     if a.episodes < 1:
         raise SystemExit("--episodes must be >= 1")
     policy, env, task = policy_env(a.run, a.task)
+    if a.axis_oracle:
+        if not policy.config.axis_aux:
+            raise SystemExit(f"--axis-oracle needs a run trained with --axis-aux; {a.run} has no axis readout")
+        policy.config.axis_oracle = True
     records = []
     for i in range(a.episodes):
         r = measure_episode(policy, env, a.seed_base + i, a.seed)
