@@ -244,13 +244,20 @@ def test_eval_axis_oracle_flag_needs_an_axis_run(tmp_path, capsys):
 
 
 def test_objects_teacher_anchor_combination_c4_exact_and_trains():
-    p = _policy(4, control="absolute", axis_aux=True, axis_hint=True, axis_objects=True, axis_teacher=True,
-                yaw_hint_anchor=True)
+    from test_grounding import _random_weights
+    from test_yaw_relative import _state, _unit_actions
+    torch.manual_seed(0)
+    p = build_policy("equivla", 4, control="absolute", fields=4, depth=1, heads=2, horizon=4, n_action_steps=4,
+                     keypoints=2, grounding="fused", backbone_kwargs=BK, axis_aux=True, axis_hint=True,
+                     axis_objects=True, axis_teacher=True, yaw_hint_anchor=True)
+    g = torch.Generator().manual_seed(1)
+    p.fit_normalizer(_state(200, g), _unit_actions((200, 4), g))
+    p = _random_weights(p).eval()
     r = epsilon_eq(p, _obs())
     assert r["max"] < 1e-4 * max(r["scale"], 1.0), r
     obs = _obs(B=2)
-    batch = dict(obs, actions=torch.randn(2, 4, p.action_dim) * 0.1, focus_xy=torch.randn(2, 2, 2) * 0.1,
+    batch = dict(obs, actions=_unit_actions((2, 4), g), focus_xy=torch.randn(2, 2, 2) * 0.1,
                  focus_axis=torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[0.6, 0.8], [float("nan")] * 2]]))
-    loss, info = p(batch)
+    loss, info = p.train()(batch)
     loss.backward()
     assert math.isfinite(info["loss"]) and info["axis_pool_loss"] > 0
