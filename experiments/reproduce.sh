@@ -145,35 +145,6 @@ tasks_new_others() {  # tasks_new_others SEED...: the baseline and EquiActor wit
     for v in baseline equiactor; do COMMON="" success runs/all-$v-axis-hint-s$s --variant $v --seed $s $NEW_RECIPE; done
   done
 }
-tasks_new_yaw() {  # tasks_new_yaw SEED...: the new EquiVLA with the yaw as a turn from the gripper's (--yaw-relative)
-  local s r
-  for s in "$@"; do
-    r=runs/all-grounded-axis-hint-yrel-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --yaw-relative || return 1
-    result "$R/success-all-grounded-axis-hint-yrel-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
-      --seed-base 900000
-    result "$R/success-all-grounded-axis-hint-yrel-s$s.json" success --run $r --episodes 50 --workers 1
-  done
-}
-tasks_new_anchor() {  # tasks_new_anchor SEED...: the new EquiVLA with the yaw as a turn from the axis hint's (--yaw-hint-anchor)
-  local s r
-  for s in "$@"; do
-    r=runs/all-grounded-axis-hint-anchor-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --yaw-hint-anchor || return 1
-    result "$R/success-all-grounded-axis-hint-anchor-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
-      --seed-base 900000
-    result "$R/success-all-grounded-axis-hint-anchor-s$s.json" success --run $r --episodes 50 --workers 1
-  done
-}
-tasks_new_axis_near() {  # tasks_new_axis_near SEED...: the new EquiVLA with the axis loss down-weighted where the gripper's yaw lies on the axis (--axis-near 20)
-  local s r
-  for s in "$@"; do
-    r=runs/all-grounded-axis-hint-near-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --axis-near 20 || return 1
-    result "$R/success-all-grounded-axis-hint-near-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
-      --seed-base 900000
-  done
-}
 axis_first_frames() {  # axis_first_frames RUN...: the axis readout on the first frame of 40 align validation scenes
   local r
   for r in "$@"; do
@@ -182,32 +153,33 @@ axis_first_frames() {  # axis_first_frames RUN...: the axis readout on the first
       && mv "$R/grasp-yaw-first-$r.json.tmp" "$R/grasp-yaw-first-$r.json"; }
   done
 }
-tasks_new_slow() {  # tasks_new_slow SEED...: --axis-near 20 on demonstrations whose experts turn at most 0.1 rad per step
-  local s r
-  for s in "$@"; do
-    r=runs/all-grounded-axis-hint-near-slow-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --axis-near 20 --data-dir data/yaw0.1 --expert-yaw-rate 0.1 || return 1
-    result "$R/success-all-grounded-axis-hint-near-slow-s$s-validation.json" success --run $r --episodes 50 \
-      --workers 1 --seed-base 900000
-  done
-}
-tasks_new_objects() {  # tasks_new_objects SEED...: the new EquiVLA with one axis pool per named object and one shared axis map (--axis-objects)
-  local s r
-  for s in "$@"; do
-    r=runs/all-grounded-axis-hint-objects-s$s
-    COMMON="" train $r --seed $s $NEW_RECIPE --axis-objects || return 1
-    result "$R/success-all-grounded-axis-hint-objects-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
-      --seed-base 900000
-  done
-}
-teacher_runs() {  # teacher_runs NAME "FLAGS" SEED...: runs/all-grounded-axis-hint-NAME-sS trained with FLAGS; validation scenes as deployed and with the true axes (eval.py --axis-oracle, an upper bound), align failure modes of both
-  local name=$1 flags=$2 s r o; shift 2
+new_runs() {  # new_runs NAME "FLAGS" SCENES SEED...: runs/all-grounded-axis-hint-NAME-sS, the current recipe + FLAGS, on the validation scenes (SCENES=both: also the evaluation scenes)
+  local name=$1 flags=$2 scenes=$3 s r; shift 3
   for s in "$@"; do
     r=runs/all-grounded-axis-hint-$name-s$s
     COMMON="" train $r --seed $s $NEW_RECIPE $flags || return 1
+    result "$R/success-all-grounded-axis-hint-$name-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
+      --seed-base 900000
+    if [ "$scenes" = both ]; then result "$R/success-all-grounded-axis-hint-$name-s$s.json" success --run $r \
+      --episodes 50 --workers 1; fi
+  done
+}
+tasks_new_yaw() { new_runs yrel "--yaw-relative" both "$@"; }          # the yaw as a turn from the gripper's
+tasks_new_anchor() { new_runs anchor "--yaw-hint-anchor" both "$@"; }   # the yaw as a turn from the axis hint's
+# the axis loss down-weighted where the gripper's yaw lies on the axis; the same on demonstrations
+# whose experts turn at most 0.1 rad per step
+tasks_new_axis_near() { new_runs near "--axis-near 20" validation "$@"; }
+tasks_new_slow() { new_runs near-slow "--axis-near 20 --data-dir data/yaw0.1 --expert-yaw-rate 0.1" validation "$@"; }
+# one axis pool per named object and one shared axis map
+tasks_new_objects() { new_runs objects "--axis-objects" validation "$@"; }
+teacher_runs() {  # teacher_runs NAME "FLAGS" SEED...: new_runs, then the validation scenes with the true axes (eval.py --axis-oracle, an upper bound) and the align failure modes with and without them
+  local name=$1 flags=$2 s r o f; shift 2
+  for s in "$@"; do
+    r=runs/all-grounded-axis-hint-$name-s$s
+    new_runs "$name" "$flags" validation $s || return 1
+    result "$R/success-all-grounded-axis-hint-$name-s$s-validation-oracle.json" success --run $r --episodes 50 \
+      --workers 1 --seed-base 900000 --axis-oracle
     for o in "" "--axis-oracle"; do
-      result "$R/success-all-grounded-axis-hint-$name-s$s-validation${o:+-oracle}.json" success --run $r --episodes 50 \
-        --workers 1 --seed-base 900000 $o
       f="$R/failures-all-grounded-axis-hint-$name-s$s-align${o:+-oracle}.jsonl"
       [ -s "$f" ] || { python3 -m experiments.diagnostics.failure_modes --run $r --task align --episodes 50 \
         --seed-base 900000 $o > "$f.tmp" && mv "$f.tmp" "$f"; }
