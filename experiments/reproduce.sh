@@ -17,6 +17,7 @@
 #   QUEUE=tasks-objects bash experiments/reproduce.sh # only table 1b's --axis-objects rows (two queues)
 #   QUEUE=tasks-teacher bash experiments/reproduce.sh # only table 1b's --axis-teacher rows and their true-axes bound
 #   QUEUE=tasks-teacher-anchor bash experiments/reproduce.sh # the same + --axis-objects --yaw-hint-anchor
+#   QUEUE=tasks-teacher-anchor-near bash experiments/reproduce.sh # that + --axis-near 20
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -190,6 +191,9 @@ teacher_runs() {  # teacher_runs NAME "FLAGS" SEED...: new_runs, then the valida
 tasks_new_teacher() { teacher_runs teacher "--axis-teacher" "$@"; }
 # the same with per-object axis pools and the yaw as a turn from the hint's
 tasks_new_teacher_anchor() { teacher_runs objects-teacher-anchor "--axis-objects --axis-teacher --yaw-hint-anchor" "$@"; }
+# that + no axis-loss credit where the gripper's yaw lies on the axis
+tasks_new_teacher_anchor_near() {
+  teacher_runs objects-teacher-anchor-near "--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20" "$@"; }
 tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
   local s v r
   for s in "$@"; do
@@ -311,6 +315,8 @@ case "${QUEUE:-all}" in
   tasks-teacher) tasks_new_teacher 0 & tasks_new_teacher 1 & wait; axis_first_frames all-grounded-axis-hint-teacher-s{0,1} ;;
   tasks-teacher-anchor) tasks_new_teacher_anchor 0 & tasks_new_teacher_anchor 1 & wait
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-s{0,1} ;;
+  tasks-teacher-anchor-near) tasks_new_teacher_anchor_near 0 & tasks_new_teacher_anchor_near 1 & wait
+    axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -318,7 +324,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
