@@ -375,9 +375,10 @@ def main(argv=None):
         if n is not None and n > pol.config.horizon:
             ap.error(f"--n-action-steps {n} exceeds the horizon {pol.config.horizon} of {run}")
         if getattr(a, "axis_oracle", False):
-            if not pol.config.axis_aux:
-                ap.error(f"--axis-oracle needs a run trained with --axis-aux; {run} has no axis readout")
-            pol.config.axis_oracle = True
+            try:
+                pol.use_true_axes()
+            except ValueError as e:
+                ap.error(f"--axis-oracle on {run}: {e}")
     a.fn(a)
 
 

@@ -194,18 +194,6 @@ tasks_new_teacher_anchor() { teacher_runs objects-teacher-anchor "--axis-objects
 # that + no axis-loss credit where the gripper's yaw lies on the axis
 tasks_new_teacher_anchor_near() {
   teacher_runs objects-teacher-anchor-near "--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20" "$@"; }
-tasks_anchor_others() {  # tasks_anchor_others SEED...: the baseline and EquiActor with --yaw-hint-anchor
-  local s v r
-  for s in "$@"; do
-    for v in baseline equiactor; do
-      r=runs/all-$v-axis-hint-anchor-s$s
-      COMMON="" train $r --variant $v --seed $s $NEW_RECIPE --yaw-hint-anchor || return 1
-      result "$R/success-all-$v-axis-hint-anchor-s$s-validation.json" success --run $r --episodes 50 --workers 1 \
-        --seed-base 900000
-      result "$R/success-all-$v-axis-hint-anchor-s$s.json" success --run $r --episodes 50 --workers 1
-    done
-  done
-}
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do

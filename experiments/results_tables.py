@@ -10,6 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
+from models.policy import FOCUS_SCALE
 from sim.rollout import wilson
 
 VARIANTS = (("baseline", "GR00T-style baseline"), ("equiactor", "baseline + EquiActor"), ("equivla", "EquiVLA"))
@@ -253,6 +254,18 @@ def _table_all_tasks_validation(d: Path, tasks: tuple) -> None:
         cells = [cell(pooled([success_of(d, r, t) for r in runs])) for t in tasks]
         print(f"| {name} | " + " | ".join(cells) + f" | {cell(pooled([success_of(d, r) for r in runs]))} | "
               + " | ".join(cell(success_of(d, r)) for r in runs) + " |")
+    # the auxiliary losses at the end of training (focus, axis, and axis_objects' pool loss; its
+    # RMS position error in cm is FOCUS_SCALE * sqrt(2 * loss))
+    print("\nTheir auxiliary losses at the end of training (means of the last 10 logged values, `metrics.jsonl`; "
+          "pool: `--axis-objects`' pool loss, its RMS position error in cm):\n")
+    print("| run | focus s0 | focus s1 | axis s0 | axis s1 | pool s0 | pool s1 |\n|---|---|---|---|---|---|---|")
+    fmt = lambda x, p: "-" if x is None else f"{x:.{p}f}"  # noqa: E731
+    pool = lambda x: "-" if x is None else f"{x:.4f} ({100 * FOCUS_SCALE * (2 * x) ** 0.5:.1f} cm)"  # noqa: E731
+    for v in dict.fromkeys(v for v, _, _ in rows):
+        runs = [f"all-{v}-s{i}" for i in (0, 1)]
+        print(f"| `{v}` | " + " | ".join([fmt(end_mean(r, "focus_loss"), 5) for r in runs]
+                                        + [fmt(end_mean(r, "axis_loss"), 4) for r in runs]
+                                        + [pool(end_mean(r, "axis_pool_loss")) for r in runs]) + " |")
 
 
 def _table_all_tasks(d: Path, tasks: tuple) -> None:

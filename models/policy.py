@@ -386,6 +386,17 @@ def _gripper_yaw(state_raw: torch.Tensor) -> torch.Tensor:
     return c / c.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
 
+def _true_axes(focus_axis, device):
+    """``(values, defined)`` of true long axes ``focus_axis`` ``(B, 2, 2)`` (rho_2 rows; the
+    training targets :func:`sim.data.focus_axis` mark an undefined row NaN, the env's
+    ``info["focus_axis"]`` a zero vector): ``values`` ``(B, 2, 2)`` float32 on ``device`` with
+    undefined rows 0, ``defined`` ``(B, 2)`` bool."""
+    fa = focus_axis if isinstance(focus_axis, torch.Tensor) else torch.as_tensor(np.asarray(focus_axis, np.float32))
+    fa = fa.float().to(device).reshape(-1, 2, 2)
+    values = torch.nan_to_num(fa)
+    return values, torch.isfinite(fa).all(-1) & (values.abs().sum(-1) > 0)
+
+
 def _point_loss(pred, s_raw, focus_xy, focus_near: float, device):
     """Half the squared error per point of predicted points ``pred`` ``(B, 4)`` (object,
     destination; units of ``FOCUS_SCALE`` m) against ``focus_xy`` ``(B, 2, 2)`` metres: a plain
@@ -679,10 +690,8 @@ class Policy(nn.Module):
         if self.config.axis_oracle and focus_axis is None:
             raise ValueError("an axis_oracle policy needs the true 'focus_axis' (B, 2, 2) in its batch/observation")
         if focus_axis is not None:
-            fa = focus_axis if isinstance(focus_axis, torch.Tensor) else torch.as_tensor(np.asarray(focus_axis, np.float32))
-            fa = fa.float().to(keypoints.device).reshape(-1, 2, 2)
-            ok = (torch.isfinite(fa).all(-1) & (torch.nan_to_num(fa).abs().sum(-1) > 0))[..., None]   # (B, 2, 1)
-            true = torch.where(ok, torch.nan_to_num(fa), keypoints[:, -4:].reshape(-1, 2, 2)).reshape(-1, 4)
+            true, ok = _true_axes(focus_axis, keypoints.device)
+            true = torch.where(ok[..., None], true, keypoints[:, -4:].reshape(-1, 2, 2)).reshape(-1, 4)
             keypoints = torch.cat([keypoints[:, :-4], true], -1)
         B, parts = keypoints.shape[0], [keypoints]
         if self.config.focus_relative:
@@ -774,7 +783,7 @@ class Policy(nn.Module):
         """The axis head's auxiliary loss (``None`` without an axis head or ``focus_axis``): half
         the mean squared error of the predicted ``(cos 2 yaw, sin 2 yaw)`` rows (the last
         ``AXIS_REP`` entries of ``kp``) against ``focus_axis`` (B, 2, 2), over the rows that are
-        defined (finite: objects with a long axis, :func:`sim.data.focus_axis`).
+        defined (objects with a long axis, :func:`sim.data.focus_axis`; :func:`_true_axes`).
 
         ``axis_near`` > 0 (degrees; needs the raw state ``s_raw`` (B, >= 5)) weights each row by
         ``min(1, e / axis_near)``, ``e`` in [0, 90] the angle between the row's axis and the
@@ -783,15 +792,13 @@ class Policy(nn.Module):
         if self.axis_head is None or focus_axis is None:
             return None
         B = kp.shape[0]
-        tgt = torch.as_tensor(np.asarray(focus_axis, np.float32) if not isinstance(focus_axis, torch.Tensor)
-                              else focus_axis).to(device).reshape(B, 2, 2)
-        ok = torch.isfinite(tgt).all(-1)                                        # (B, 2)
-        se = ((kp[:, -4:].reshape(B, 2, 2) - torch.nan_to_num(tgt)) ** 2).sum(-1)
+        tgt, ok = _true_axes(focus_axis, device)                                # (B, 2, 2), (B, 2)
+        se = ((kp[:, -4:].reshape(B, 2, 2) - tgt) ** 2).sum(-1)
         if axis_near > 0:
             if s_raw is None:
                 raise ValueError("axis_near needs the raw state (the gripper's yaw)")
             c = _gripper_yaw(s_raw)
-            rel = _cmul(torch.nan_to_num(tgt), _cmul(c, c)[:, None], conj_b=True)      # (B, 2, 2)
+            rel = _cmul(tgt, _cmul(c, c)[:, None], conj_b=True)                 # (B, 2, 2)
             e = torch.atan2(rel[..., 1], rel[..., 0]).abs() * (90.0 / math.pi)       # degrees in [0, 90]
             w = (e / axis_near).clamp(max=1.0) * ok
             return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
@@ -952,6 +959,15 @@ class Policy(nn.Module):
     @property
     def n_action_steps(self) -> int:
         return self.config.n_action_steps
+
+    def use_true_axes(self) -> "Policy":
+        """Switch on the ``axis_oracle`` diagnostic for a loaded policy (``eval.py --axis-oracle``,
+        ``failure_modes --axis-oracle``): from now on the action head reads the true long axes
+        (``privileged_keys`` then asks the rollout for them).  Needs an axis readout."""
+        if not self.config.axis_aux:
+            raise ValueError("the true-axes diagnostic needs a run trained with --axis-aux (this policy has no axis readout)")
+        self.config.axis_oracle = True
+        return self
 
     @property
     def privileged_keys(self) -> tuple[str, ...]:

@@ -16,6 +16,7 @@ from cyclic import Rep
 from models.equivariance import epsilon_eq
 from models.policy import AXIS_POOL_REP, AXIS_REP, PolicyConfig, build_policy, from_pretrained, save_pretrained
 
+from test_axis import _rot
 from test_grounding import BK, _obs, _policy, _scenes
 
 
@@ -25,11 +26,6 @@ def _readout(p, obs):
         f = p.encode_frames(obs["top"], obs["wrist"])
         kp = p.context(f, obs["instruction"], len(obs["instruction"]))[-1]
     return kp[:, -8:-4].reshape(-1, 2, 2), kp[:, -4:].reshape(-1, 2, 2)
-
-
-def _rot(angle):
-    c, s = math.cos(angle), math.sin(angle)
-    return torch.tensor([[c, -s], [s, c]], dtype=torch.float32)
 
 
 def test_axis_objects_layout_and_validation():

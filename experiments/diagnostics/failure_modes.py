@@ -134,9 +134,10 @@ def main(argv=None):
         raise SystemExit("--episodes must be >= 1")
     policy, env, task = policy_env(a.run, a.task)
     if a.axis_oracle:
-        if not policy.config.axis_aux:
-            raise SystemExit(f"--axis-oracle needs a run trained with --axis-aux; {a.run} has no axis readout")
-        policy.config.axis_oracle = True
+        try:
+            policy.use_true_axes()
+        except ValueError as e:
+            raise SystemExit(f"--axis-oracle on {a.run}: {e}") from None
     records = []
     for i in range(a.episodes):
         r = measure_episode(policy, env, a.seed_base + i, a.seed)
