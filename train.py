@@ -85,6 +85,8 @@ class Config:
     focus_near: float = config_field(0.05, "metres: down-weight focus points the gripper is at (0 = off)")
     axis_near: float = config_field(0.0, "degrees: down-weight long-axis targets (--axis-aux) the gripper's yaw "
                                     "lies on, weight min(1, angle / axis_near) (0 = off)")
+    axis_near_open: bool = config_field(False, "apply --axis-near only while the gripper is open (held frames, "
+                                        "where the place hint reads the held object's axis, keep weight 1)")
     # the policy's architecture: every field of models.PolicyConfig is a flag of the same name
     policy: PolicyConfig = config_field(PolicyConfig, "the policy (models.PolicyConfig)")
     # training-distribution restriction (rotation-generalisation experiment)
@@ -98,6 +100,8 @@ class Config:
 
     def __post_init__(self):
         validate_config(self, TRAIN_RULES)
+        if self.axis_near_open and not self.axis_near:
+            raise ValueError("axis_near_open restricts axis_near, which is 0 (off): set --axis-near too")
         import sim
         names = self._task_names()
         if not names:
@@ -144,7 +148,7 @@ TRAIN_RULES = {
     "warmup": ("int", (0, None)), "seed": ("int", (0, 2**31 - 1)), "out": ("str", None), "resume": ("bool", None),
     "device": ("str", None), "bf16": ("bool", None), "ckpt_every": ("int", (1, None)), "log_every": ("int", (1, None)),
     "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "axis_near": ("real", (0.0, 90.0)),
-    "narrow": ("bool", None),
+    "axis_near_open": ("bool", None), "narrow": ("bool", None),
     "start_radius": ("real", (0.0, 0.2)), "eval_episodes": ("int", (0, None)), "eval_workers": ("int", (1, 64)),
     "eval_seed": ("int", (0, 2**31 - 1)),
 }
@@ -509,7 +513,8 @@ def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, dige
             torch.manual_seed(cfg.seed * 1_000_003 + step * 101 + rank)  # noise / flow-time draws
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, info = model(batch, noise_samples=cfg.noise_samples, focus_weight=cfg.focus_weight,
-                                   focus_near=cfg.focus_near, axis_near=cfg.axis_near)
+                                   focus_near=cfg.focus_near, axis_near=cfg.axis_near,
+                                   axis_near_open=cfg.axis_near_open)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)

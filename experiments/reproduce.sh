@@ -194,6 +194,10 @@ tasks_new_teacher_anchor() { teacher_runs objects-teacher-anchor "--axis-objects
 # that + no axis-loss credit where the gripper's yaw lies on the axis
 tasks_new_teacher_anchor_near() {
   teacher_runs objects-teacher-anchor-near "--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20" "$@"; }
+# that, with the held frames keeping their weight (the place hint reads the held object's axis)
+tasks_new_teacher_anchor_near_open() {
+  teacher_runs objects-teacher-anchor-near-open \
+    "--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20 --axis-near-open" "$@"; }
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
@@ -305,6 +309,8 @@ case "${QUEUE:-all}" in
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-s{0,1} ;;
   tasks-teacher-anchor-near) tasks_new_teacher_anchor_near 0 & tasks_new_teacher_anchor_near 1 & wait
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-s{0,1} ;;
+  tasks-teacher-anchor-near-open) tasks_new_teacher_anchor_near_open 0 & tasks_new_teacher_anchor_near_open 1 & wait
+    axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-open-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -312,7 +318,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -717,7 +717,7 @@ class Policy(nn.Module):
         return ((c.beta_s - b) / c.beta_s).clamp(0.0, 1.0).to(device)
 
     def forward(self, batch: dict, noise_samples: int = 1, focus_weight: float = 1.0, focus_near: float = 0.0,
-                axis_near: float = 0.0):
+                axis_near: float = 0.0, axis_near_open: bool = False):
         """Flow-matching loss, Eq. (flow_loss): ``E || v(a_k, k, z, s) - (a - eps) ||^2`` (mean
         over unpadded steps and action dims).  Returns ``(loss, {"loss": float})``.
 
@@ -734,7 +734,8 @@ class Policy(nn.Module):
         is "right", so without it the head learns to find the gripper, not the block.  ``axis_near``
         > 0 (degrees) does the same for the axis head (:meth:`_axis_loss`): most demo frames have
         the gripper's yaw on the axis of the object it is at, so without it the head learns to read
-        the gripper's yaw, not the object's axis."""
+        the gripper's yaw, not the object's axis; ``axis_near_open`` restricts that to the frames
+        where the gripper is open."""
         self._check_fitted()
         n = int(noise_samples)
         if n < 1:
@@ -752,7 +753,7 @@ class Policy(nn.Module):
         extra = self.head_extra(kp, s_raw, batch.get("focus_xy"), true_axes)
         an = self.yaw_to_head(self.action_norm.normalize(a), self.yaw_anchor(s_raw, extra))
         aux = self._focus_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
-        axis = self._axis_loss(kp, batch.get("focus_axis"), an.device, s_raw, axis_near)
+        axis = self._axis_loss(kp, batch.get("focus_axis"), an.device, s_raw, axis_near, axis_near_open)
         pool = self._axis_pool_loss(kp, s_raw, batch.get("focus_xy"), focus_near, an.device)
         # the EquiActor reads the B contexts once for the n samples of each (context_repeats);
         # the baseline DiT gets every context row repeated
@@ -779,7 +780,7 @@ class Policy(nn.Module):
             loss = loss + focus_weight * pool
         return loss, info
 
-    def _axis_loss(self, kp, focus_axis, device, s_raw=None, axis_near: float = 0.0):
+    def _axis_loss(self, kp, focus_axis, device, s_raw=None, axis_near: float = 0.0, axis_near_open: bool = False):
         """The axis head's auxiliary loss (``None`` without an axis head or ``focus_axis``): half
         the mean squared error of the predicted ``(cos 2 yaw, sin 2 yaw)`` rows (the last
         ``AXIS_REP`` entries of ``kp``) against ``focus_axis`` (B, 2, 2), over the rows that are
@@ -788,7 +789,11 @@ class Policy(nn.Module):
         ``axis_near`` > 0 (degrees; needs the raw state ``s_raw`` (B, >= 5)) weights each row by
         ``min(1, e / axis_near)``, ``e`` in [0, 90] the angle between the row's axis and the
         gripper's yaw modulo 180 degrees (from ``a conj(c)^2``, both rho_2: invariant), and
-        normalises by the weights' sum: a readout that reports the gripper's yaw gets no credit."""
+        normalises by the weights' sum: a readout that reports the gripper's yaw gets no credit.
+        ``axis_near_open`` keeps weight 1 on the frames where the gripper holds something (finger
+        width in ``HOLD_WIDTH``, an invariant): there the held object's axis *is* the gripper's yaw
+        (up to the grasp's error), and the place hint ``d_p`` (:func:`yaw_hints`) is computed from
+        that row, so a readout without credit there leaves the place hint untrained."""
         if self.axis_head is None or focus_axis is None:
             return None
         B = kp.shape[0]
@@ -800,7 +805,11 @@ class Policy(nn.Module):
             c = _gripper_yaw(s_raw)
             rel = _cmul(tgt, _cmul(c, c)[:, None], conj_b=True)                 # (B, 2, 2)
             e = torch.atan2(rel[..., 1], rel[..., 0]).abs() * (90.0 / math.pi)       # degrees in [0, 90]
-            w = (e / axis_near).clamp(max=1.0) * ok
+            w = (e / axis_near).clamp(max=1.0)
+            if axis_near_open:
+                wd = s_raw[:, 5]
+                w = torch.where(((wd > HOLD_WIDTH[0]) & (wd < HOLD_WIDTH[1]))[:, None], torch.ones_like(w), w)
+            w = w * ok
             return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
         return (se * ok).sum() / (2 * ok.sum()).clamp_min(1)
 

@@ -161,6 +161,52 @@ def test_axis_near_gives_no_credit_for_reading_the_gripper_and_is_invariant(u):
         Policy._axis_loss(fake, kp, tgt, "cpu", None, axis_near=20.0)
 
 
+@pytest.mark.parametrize("u", [2, 3, 4, 8])
+def test_axis_near_open_keeps_the_held_frames_and_is_invariant(u):
+    """``axis_near_open``: frames whose finger width lies in ``HOLD_WIDTH`` (holding) keep weight 1
+    on every defined row, open frames get ``axis_near``'s weights; invariant under every g of
+    C_u (the width is an invariant); without ``axis_near`` the training config refuses it."""
+    from cyclic import Rep
+    from models.policy import HOLD_WIDTH, Policy
+    torch.manual_seed(1)
+    B = 6
+    gam = torch.rand(B) * 2 * math.pi
+    s = torch.zeros(B, 6)
+    s[:, 3], s[:, 4] = torch.cos(gam), torch.sin(gam)
+    held = torch.tensor([True, False, True, False, True, False])
+    s[:, 5] = torch.where(held, torch.tensor(sum(HOLD_WIDTH) / 2), torch.tensor(HOLD_WIDTH[1] + 0.01))
+    off = torch.tensor([0.0, 5.0, 10.0, 30.0, 0.0, 15.0]) * math.pi / 180
+    phi = torch.stack([gam, gam + off], 1)                                   # row 0 on the gripper's yaw
+    tgt = torch.stack([torch.cos(2 * phi), torch.sin(2 * phi)], -1)
+    tgt[4, 1] = float("nan")
+    pred = torch.randn(B, 2, 2)
+    kp = torch.cat([torch.randn(B, 3), pred.reshape(B, 4)], 1)
+    fake = type("P", (), {"axis_head": type("H", (), {})()})()
+    loss = Policy._axis_loss(fake, kp, tgt, "cpu", s, axis_near=20.0, axis_near_open=True)
+    w_open = torch.stack([torch.zeros(B), (off * 180 / math.pi / 20.0).clamp(max=1)], 1)
+    w = torch.where(held[:, None], torch.ones(B, 2), w_open)
+    w[4, 1] = 0
+    se = ((pred - torch.nan_to_num(tgt)) ** 2).sum(-1)
+    torch.testing.assert_close(loss, (se * w).sum() / (2 * w.sum()), atol=1e-5, rtol=1e-5)
+    # differs from plain axis_near exactly because the held rows count
+    plain = Policy._axis_loss(fake, kp, tgt, "cpu", s, axis_near=20.0)
+    torch.testing.assert_close(plain, (se * w_open * ~tgt.isnan().any(-1)).sum()
+                               / (2 * (w_open * ~tgt.isnan().any(-1)).sum()), atol=1e-5, rtol=1e-5)
+    assert not torch.isclose(plain, loss)
+    r1, r2 = Rep("1xR1", u), Rep("1xR2", u)
+    for g in range(u):
+        sg = s.clone()
+        sg[:, 3:5] = r1.act(g, s[:, 3:5])
+        kpg = torch.cat([kp[:, :3], r2.act(g, pred).reshape(B, 4)], 1)
+        lg = Policy._axis_loss(fake, kpg, r2.act(g, tgt), "cpu", sg, axis_near=20.0, axis_near_open=True)
+        torch.testing.assert_close(lg, loss, atol=1e-5, rtol=1e-5)
+    from scripts import load_script
+    train = load_script("train.py")
+    with pytest.raises(ValueError, match="axis_near_open"):
+        train.Config(axis_near_open=True)
+    assert train.Config(axis_near_open=True, axis_near=20.0).axis_near_open
+
+
 def test_axis_aux_is_validated_and_off_by_default():
     assert PolicyConfig().axis_aux is False
     with pytest.raises(ValueError, match="axis_aux needs keypoints"):
