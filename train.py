@@ -67,6 +67,8 @@ class Config:
                                 "missing --backbone is pretrained over its tokens (models/encoders.py)")
     pretrain_steps: int = config_field(1000, "backbone pretraining steps (when the backbone is missing)")
     pretrain_scenes: int = config_field(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
+    pretrain_axis_weight: float = config_field(0.0, "weight of the named objects' long-axis objective in that "
+                                               "pretraining (models.pretrain; 0 = positions only)")
     cache_dir: str = config_field("cache", "frozen-backbone feature cache, keyed by weights + data")
     steps: int = config_field(2000, "training steps")
     batch_size: int = config_field(64, "global batch size (divided among DDP processes)")
@@ -111,6 +113,9 @@ class Config:
                 sim.task_spec(t)
             except ValueError as e:
                 raise ValueError(f"tasks={self.tasks!r}: {e}") from None
+        if self.pretrain_axis_weight and not any(sim.data.long_axis_rows(t) for t in names):
+            raise ValueError(f"pretrain_axis_weight needs a task with a long-axis object (bar, marker: "
+                             f"sim.data.long_axis_rows); tasks={self.tasks!r} has none")
         if self.expert_yaw_rate:
             from sim.experts import check_yaw_rate
             try:
@@ -142,6 +147,7 @@ TRAIN_RULES = {
     "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
     "expert_yaw_rate": ("real", (0.0, None)),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
+    "pretrain_axis_weight": ("real", (0.0, None)),
     "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
@@ -372,7 +378,8 @@ def ensure_backbone(cfg: Config):
         frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
         log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
         encoder = {"vit": HFVisionEncoder(cfg.encoder)} if cfg.encoder else {}  # frozen: only the fusion trains
-        bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log, **encoder)
+        bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log,
+                               axis_weight=cfg.pretrain_axis_weight, **encoder)
         bb.save(path)
     if dist.is_initialized():
         dist.barrier()

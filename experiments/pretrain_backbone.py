@@ -51,7 +51,13 @@ def main(argv=None) -> int:
     ap.add_argument("--encoder", default=None,
                     help="a local transformers vision model folder (save_pretrained) as the frozen patch encoder: "
                          "only the fusion side is pretrained over its tokens (models/encoders.py)")
+    ap.add_argument("--axis-weight", type=float, default=0.0,
+                    help="weight of the long-axis objective on the fused tokens (0 = off; models.pretrain)")
     args = ap.parse_args(argv)
+    if not (math.isfinite(args.axis_weight) and args.axis_weight >= 0):
+        ap.error(f"--axis-weight must be a finite number >= 0, got {args.axis_weight}")
+    if args.axis_weight > 0 and args.ground_loss != "heatmap":
+        ap.error("--axis-weight needs --ground-loss heatmap")
     if not (math.isfinite(args.lr) and args.lr > 0):
         ap.error(f"--lr must be a finite number > 0, got {args.lr}")
     if args.scenes < 0:
@@ -65,6 +71,9 @@ def main(argv=None) -> int:
         ho = DemoDataset(args.eval_data) if args.eval_data else None
     except (DatasetError, ValueError) as e:
         ap.error(f"--data / --eval-data: {e}")
+    if args.axis_weight > 0 and np.isnan(ds.focus_axis).all():
+        ap.error("--axis-weight needs --data with a long-axis object (bar, marker: sim.data.long_axis_rows); "
+                 "its frames have no defined focus_axis")
     encoder = {}
     if args.encoder:  # checked before the scenes are rendered
         from models.encoders import HFVisionEncoder
@@ -84,9 +93,10 @@ def main(argv=None) -> int:
         fe = np.asarray(ho.frame_episode)
         first = np.r_[True, fe[1:] != fe[:-1]]
         ev = dict(top=ho.top[first], wrist=ho.wrist[first], focus_xy=ho.focus_xy[first],
-                  instruction=[ho.instructions[int(e)] for e in fe[first]])
+                  focus_axis=ho.focus_axis[first], instruction=[ho.instructions[int(e)] for e in fe[first]])
     bb = pretrain_backbone(frames, steps=args.steps, seed=args.seed, batch=args.batch, lr=args.lr,
                            ground_near=args.ground_near, ground_loss=args.ground_loss, eval_frames=ev,
+                           axis_weight=args.axis_weight,
                            image_size=int(ds.top.shape[1]), **encoder)
     bb.save(args.out)
     import safeio

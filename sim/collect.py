@@ -296,9 +296,11 @@ def _render_scenes(env, seeds, rng, h_lo: float, h_hi: float, bar) -> dict:
     """Reset ``env`` to each seed and render it with the gripper at a random point of the
     sector's part of the workspace disk (uniform in area) at a random height in [h_lo, h_hi];
     returns lists per key: ``top``/``wrist`` (H, W, 3), ``state`` (6,), ``focus_xy`` (2, 2),
-    ``instruction``."""
+    ``focus_axis`` (2, 2) (:func:`sim.data.focus_axis`, NaN rows where undefined), ``instruction``."""
+    import numpy as np
     from . import scene as S
-    out = {k: [] for k in ("top", "wrist", "state", "focus_xy", "instruction")}
+    from .data import focus_axis
+    out = {k: [] for k in ("top", "wrist", "state", "focus_xy", "focus_axis", "instruction")}
     for s in seeds:
         env.reset(seed=s)
         r = S.WORKSPACE_RADIUS * math.sqrt(rng.uniform())
@@ -308,6 +310,8 @@ def _render_scenes(env, seeds, rng, h_lo: float, h_hi: float, bar) -> dict:
         for k in ("top", "wrist", "state", "instruction"):
             out[k].append(obs[k])
         out["focus_xy"].append(env.focus_xy())
+        yaw = np.asarray(env.object_poses()[1], np.float32)[None]
+        out["focus_axis"].append(focus_axis(yaw, [env.task], np.zeros(1, np.int64))[0])
         if bar is not None:
             bar.update(1)
     return out
@@ -329,7 +333,8 @@ def scene_frames(task, n, seed_start=500_000, image_size=IMAGE_SIZE, env_kwargs=
 
     Returns the layout of ``DemoDataset.frames()`` that :func:`models.pretrain.pretrain_backbone`
     reads: ``top``/``wrist`` (n, H, W, 3) uint8, ``state`` (n, 6) float32, ``focus_xy``
-    (n, 2, 2) float32 (rows rho_1), ``instruction`` (n strings).
+    (n, 2, 2) float32 (rows rho_1), ``focus_axis`` (n, 2, 2) float32 (rows rho_2, NaN where the
+    object has no long axis), ``instruction`` (n strings).
     """
     import numpy as np
     from .env import EVAL_SEED_BASE, TabletopEnv
@@ -363,7 +368,8 @@ def pretraining_frames(dataset, scenes: int = 3000, seed: int = 0, seed_start: i
     workspace (``sim.collect.scene_frames``, seeds ``seed_start + 100000 * i``).  Layout of
     :func:`models.pretrain.pretrain_backbone`'s ``frames`` (``instruction`` per frame)."""
     import numpy as np
-    parts = {"top": [dataset.top], "wrist": [dataset.wrist], "state": [dataset.state], "focus_xy": [dataset.focus_xy]}
+    parts = {"top": [dataset.top], "wrist": [dataset.wrist], "state": [dataset.state], "focus_xy": [dataset.focus_xy],
+             "focus_axis": [dataset.focus_axis]}
     instr = [dataset.instructions[int(e)] for e in dataset.frame_episode]
     for i, t in enumerate(sorted(set(dataset.tasks)) if scenes > 0 else []):
         sf = scene_frames(t, scenes, seed_start=seed_start + 100_000 * i, image_size=int(dataset.top.shape[1]), seed=seed)

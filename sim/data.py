@@ -546,6 +546,17 @@ def _pad_object_slots(cols: dict) -> None:
                                               np.nan, c.dtype)], axis=1) for c in cols[k]]
 
 
+def long_axis_rows(task: str) -> list[int]:
+    """The rows of :func:`focus_axis` that are defined for ``task`` (a simulator task name): 0 when
+    its object to move has a long axis (``scene.KINDS[kind]["yaw_period"] == pi``: bar, marker), 1
+    when its destination has one."""
+    from . import scene as S
+    from .env import task_spec
+    spec = task_spec(task)
+    return [row for row, slot in enumerate((spec.mover, spec.dest))
+            if S.KINDS[spec.kinds[slot]]["yaw_period"] == math.pi]
+
+
 def focus_axis(object_yaw: np.ndarray, episode_tasks: list, frame_episode: np.ndarray) -> np.ndarray:
     """``(N, 2, 2)`` float32 orientation targets of the object to move and its destination (rows,
     as ``focus_xy``): ``(cos 2 yaw, sin 2 yaw)`` -- a rho_2 vector, defined for objects with a
@@ -555,19 +566,17 @@ def focus_axis(object_yaw: np.ndarray, episode_tasks: list, frame_episode: np.nd
     ``object_yaw`` (N, K) radians; ``episode_tasks`` the task name of each episode;
     ``frame_episode`` (N,) the episode of each frame.  Rotating a scene by theta adds theta to
     every yaw, so the rows rotate by 2 theta (rho_2)."""
-    from . import scene as S
     from .env import task_spec
     out = np.full((len(frame_episode), 2, 2), np.nan, np.float32)
     for name in sorted(set(episode_tasks)):
         try:
-            spec = task_spec(name)
+            spec, rows = task_spec(name), long_axis_rows(name)
         except ValueError:  # not one of the simulator's tasks (an imported dataset): no targets
             continue
         frames = np.isin(frame_episode, [e for e, t in enumerate(episode_tasks) if t == name])
-        for row, slot in enumerate((spec.mover, spec.dest)):
-            if S.KINDS[spec.kinds[slot]]["yaw_period"] == math.pi:
-                y = 2 * object_yaw[frames, slot].astype(np.float64)
-                out[frames, row] = np.stack([np.cos(y), np.sin(y)], -1)
+        for row in rows:
+            y = 2 * object_yaw[frames, (spec.mover, spec.dest)[row]].astype(np.float64)
+            out[frames, row] = np.stack([np.cos(y), np.sin(y)], -1)
     return out
 
 

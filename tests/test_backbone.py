@@ -166,6 +166,7 @@ def test_pretrain_cli_adds_scenes_and_logs_heldout_error(tmp_path, capsys):
     ds = DemoDataset([d])
     fr = pretrain_frames(ds, scenes=3)
     assert fr["top"].shape[0] == len(ds) + 3 == len(fr["instruction"]) == fr["state"].shape[0]
+    assert fr["focus_axis"].shape == (len(ds) + 3, 2, 2) and np.isnan(fr["focus_axis"]).all()  # block, pad
     out = tmp_path / "bb.safetensors"
     assert main(["--data", str(d), "--steps", "2", "--batch", "4", "--scenes", "3", "--eval-data", str(d),
                  "--out", str(out)]) == 0
@@ -173,3 +174,98 @@ def test_pretrain_cli_adds_scenes_and_logs_heldout_error(tmp_path, capsys):
     log = json.loads((tmp_path / "bb.safetensors.log.json").read_text())["log"]
     assert np.isfinite(log[-1]["eval_mover_cm"]) and np.isfinite(log[-1]["eval_dest_cm"])
     assert Backbone.load(out).image_size == 64
+    # the long-axis objective is refused, before any scene is rendered, for data without a long axis
+    with pytest.raises(SystemExit):
+        main(["--data", str(d), "--steps", "1", "--scenes", "3", "--axis-weight", "1", "--out", str(out)])
+    assert "long-axis object" in capsys.readouterr().err
+
+
+def _bar_frames(N, seed=0, half_width=0.22, size=32):
+    """Frames with a bright 12 x 3 px bar at focus_xy[:, 0], its long axis at a random angle phi:
+    ``focus_axis[:, 0] = (cos 2 phi, sin 2 phi)``, ``focus_axis[:, 1]`` undefined (NaN)."""
+    rng = np.random.default_rng(seed)
+    focus = rng.uniform(-0.4 * half_width, 0.4 * half_width, (N, 2, 2)).astype(np.float32)
+    phi = rng.uniform(0, np.pi, N)
+    yy, xx = np.mgrid[0:size, 0:size]
+    px, py = xx + 0.5 - size / 2, size / 2 - (yy + 0.5)          # pixel centres, x right, y up
+    top = np.zeros((N, size, size, 3), np.uint8)
+    for i in range(N):
+        c = focus[i, 0] / half_width * size / 2
+        dx, dy = px - c[0], py - c[1]
+        along = dx * np.cos(phi[i]) + dy * np.sin(phi[i])
+        across = -dx * np.sin(phi[i]) + dy * np.cos(phi[i])
+        top[i][(np.abs(along) < 6) & (np.abs(across) < 1.5)] = 255
+    axis = np.full((N, 2, 2), np.nan, np.float32)
+    axis[:, 0] = np.stack([np.cos(2 * phi), np.sin(2 * phi)], -1)
+    return dict(top=top, wrist=np.zeros_like(top), focus_xy=focus, focus_axis=axis,
+                instruction=["put the red bar on the blue marker"] * N)
+
+
+def test_pretrain_axis_objective_learns_the_long_axis_under_rotation(monkeypatch):
+    """``axis_weight`` > 0: the axis head, pooled at the named point, learns a bar's long axis from
+    C_8-rotated frames -- which works only if the targets turn with the images (rho_2: twice the
+    angle) -- and the held-out mean angle error (degrees; about 45 for a guess) falls; the log rows
+    carry ``axis``; undefined rows (NaN) stay out; bad settings raise before any step."""
+    from models.pretrain import PretrainHeads, axis_angle_error
+    torch.manual_seed(0)
+    train, held = _bar_frames(128, seed=0), _bar_frames(32, seed=1)
+    run = dict(steps=120, batch=16, lr=3e-3, log_every=40, log=None, eval_frames=held, axis_weight=1.0,
+               progress=False, **BK, half_width=0.22)
+    log = pretrain_backbone(train, **run).pretrain_log
+    assert {"axis", "eval_mover_axis_deg", "eval_dest_axis_deg"} <= set(log[-1])
+    assert np.isnan(log[-1]["eval_dest_axis_deg"])            # no destination axis anywhere
+    assert all(np.isfinite(r["axis"]) for r in log)
+    assert log[-1]["eval_mover_axis_deg"] < 20.0, [r["eval_mover_axis_deg"] for r in log]
+    # the control: targets that do not turn with the images cannot be learnt
+    import models.pretrain as mp
+    with monkeypatch.context() as m:
+        m.setattr(mp, "_rotate_axes", lambda axes, th: axes)
+        wrong = pretrain_backbone(train, **run).pretrain_log
+    assert wrong[-1]["eval_mover_axis_deg"] > log[-1]["eval_mover_axis_deg"] + 10, wrong[-1]
+    # the angle error: 0 for the same axis, also for the opposite direction (phi + pi); 90 across
+    a = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])
+    torch.testing.assert_close(axis_angle_error(a, a), torch.zeros(1, 2))
+    torch.testing.assert_close(axis_angle_error(a, -a), torch.full((1, 2), 90.0))
+    # without the option the heads and the log are as before (no axis head, no axis column)
+    plain = pretrain_backbone(train, steps=2, batch=4, log_every=1, log=None, progress=False, **BK,
+                              half_width=0.22).pretrain_log
+    assert "axis" not in plain[-1]
+    torch.manual_seed(5)
+    h0 = PretrainHeads(Backbone(**BK), 4)
+    torch.manual_seed(5)
+    h1 = PretrainHeads(Backbone(**BK), 4, axis=True)
+    assert h0.axis is None and all(torch.equal(p, h1.state_dict()[k]) for k, p in h0.state_dict().items())
+    with pytest.raises(ValueError, match="focus_axis"):
+        pretrain_backbone({k: v for k, v in train.items() if k != "focus_axis"}, steps=1, axis_weight=1.0,
+                          **BK, half_width=0.22)
+    with pytest.raises(ValueError, match="focus_axis"):
+        pretrain_backbone(dict(train, focus_axis=train["focus_axis"][:, :1]), steps=1, axis_weight=1.0,
+                          **BK, half_width=0.22)
+    with pytest.raises(ValueError, match="heatmap"):
+        pretrain_backbone(train, steps=1, axis_weight=1.0, ground_loss="mse", **BK, half_width=0.22)
+    with pytest.raises(ValueError, match="axis_weight"):
+        pretrain_backbone(train, steps=1, axis_weight=-1.0, **BK, half_width=0.22)
+
+
+def test_pretraining_frames_carry_the_long_axes_of_scenes_and_demos(tmp_path):
+    """``sim.collect.pretraining_frames``: ``focus_axis`` for the demo frames (the dataset's) and the
+    scene frames (from the scene's object yaws): defined exactly on ``sim.data.long_axis_rows`` of
+    the task (align: bar and marker), unit rho_2 vectors there; ``train.py`` refuses
+    ``--pretrain-axis-weight`` for tasks without a long-axis object before any work."""
+    import sim
+    from scripts import load_script
+    from sim.collect import pretraining_frames
+    from sim.data import DemoDataset, long_axis_rows
+    assert long_axis_rows("align") == [0, 1] and long_axis_rows("place") == []
+    d = tmp_path / "align"
+    sim.collect.collect("align", 1, d, workers=1, progress=False)
+    ds = DemoDataset([d])
+    fr = pretraining_frames(ds, scenes=2)
+    a = fr["focus_axis"]
+    assert a.shape == (len(ds) + 2, 2, 2) and np.isfinite(a).all()
+    np.testing.assert_allclose(np.linalg.norm(a, axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(a[:len(ds)], ds.focus_axis)
+    train = load_script("train.py")
+    with pytest.raises(ValueError, match="long-axis object"):
+        train.Config(tasks="place", pretrain_axis_weight=1.0)
+    assert train.Config(tasks="align", pretrain_axis_weight=1.0).pretrain_axis_weight == 1.0
