@@ -198,6 +198,25 @@ tasks_new_teacher_anchor_near() {
 tasks_new_teacher_anchor_near_open() {
   teacher_runs objects-teacher-anchor-near-open \
     "--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20 --axis-near-open" "$@"; }
+# a four-task backbone pretrained with the named objects' long axes as well (--axis-weight 1; the
+# same frames, steps and seed as backbone-all-absolute), its held-out axis error logged on the first
+# frames of 30 align and stack episodes (seeds 850000+, unused elsewhere)
+axis_backbone() {
+  local t
+  for t in align stack; do
+    [ -f data/$t-heldout-absolute/index.json ] || python3 -m sim.collect --task $t --episodes 30 --control absolute \
+      --out data/$t-heldout-absolute --workers 1 --seed-start 850000 || return 1
+  done
+  [ -f checkpoints/backbone-all-absolute-axis.safetensors ] || python3 -m experiments.pretrain_backbone \
+    --data data/{place,pick_place,stack,align}-absolute \
+    --eval-data data/{place,pick_place,stack,align}-heldout-absolute --steps 2000 --seed 0 --threads 1 \
+    --axis-weight 1 --out checkpoints/backbone-all-absolute-axis.safetensors > runs/backbone-all-absolute-axis.log 2>&1
+}
+# per-object pools, the head on true-axis hints, the yaw from the hint's, on the axis-pretrained backbone
+tasks_new_axis_backbone() {
+  new_runs axisbb-objects-teacher-anchor \
+    "--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors" \
+    validation "$@"; }
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
@@ -311,6 +330,8 @@ case "${QUEUE:-all}" in
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-s{0,1} ;;
   tasks-teacher-anchor-near-open) tasks_new_teacher_anchor_near_open 0 & tasks_new_teacher_anchor_near_open 1 & wait
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-open-s{0,1} ;;
+  tasks-axis-backbone) axis_backbone && { tasks_new_axis_backbone 0 & tasks_new_axis_backbone 1 & wait; }
+    axis_first_frames all-grounded-axis-hint-axisbb-objects-teacher-anchor-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -318,7 +339,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
