@@ -71,14 +71,47 @@ class FieldLayout:
             self.index[cat] = torch.tensor([[self.fields[i][1] + a for a in range(d)] for i in pos],
                                            dtype=torch.long).reshape(len(pos), d)
             self.order[cat] = torch.tensor(pos, dtype=torch.long)
+        # categories whose coordinates are one contiguous run [a, b) in order: gather is a slice
+        # (a view) and assemble a concatenation for them
+        self.span = {}
+        for c in CATEGORIES:
+            flat = self.index[c].reshape(-1)
+            if flat.numel() and torch.equal(flat, torch.arange(int(flat[0]), int(flat[0]) + flat.numel())):
+                self.span[c] = (int(flat[0]), int(flat[0]) + flat.numel())
+        self._cat_of = {id(self.index[c]): c for c in CATEGORIES}
 
     def count(self, cat: str) -> int:
         return int(self.index[cat].shape[0])
 
     def gather(self, x: torch.Tensor, cat: str) -> torch.Tensor:
-        """``(..., dim)`` -> ``(..., n, d)``, the fields of category ``cat``."""
+        """``(..., dim)`` -> ``(..., n, d)``, the fields of category ``cat`` (a view of ``x`` when
+        they are one contiguous run, :attr:`span`; a copy otherwise)."""
         idx = self.index[cat]
+        sp = self.span.get(cat)
+        if sp is not None:
+            return x[..., sp[0]:sp[1]].unflatten(-1, tuple(idx.shape))
         return x[..., idx.reshape(-1).to(x.device)].unflatten(-1, tuple(idx.shape))
+
+    def assemble(self, parts, like: torch.Tensor) -> torch.Tensor:
+        """:func:`assemble` of ``parts`` = [(``self.index[cat]``, values (..., k))] into this layout's
+        ``(..., rep.dim)``.  When every part's category is a contiguous run (:attr:`span`) and the
+        runs tile the rep, the values are concatenated in coordinate order (the one part returned
+        as it is): the same tensor as :func:`assemble`'s gather, without the gather."""
+        runs = []
+        for idx, v in parts:
+            sp = self.span.get(self._cat_of.get(id(idx)))
+            if sp is None:
+                return assemble(parts, self.rep.dim, like)
+            runs.append((sp, v))
+        runs.sort(key=lambda r: r[0][0])
+        end = 0
+        for (a, b), _ in runs:
+            if a != end:
+                return assemble(parts, self.rep.dim, like)
+            end = b
+        if end != self.rep.dim or not runs:
+            return assemble(parts, self.rep.dim, like)
+        return runs[0][1] if len(runs) == 1 else torch.cat([v for _, v in runs], dim=-1)
 
 
 def assemble(parts, dim: int, like: torch.Tensor) -> torch.Tensor:

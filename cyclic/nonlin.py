@@ -123,7 +123,7 @@ class NormNonlinearity(RepModule):
             a = xf if pb is None else xf + pb[i:i + n, None].to(x.dtype)
             parts.append((lay.index[c], self.fn(a).flatten(-2)))
             i += n
-        return assemble(parts, self.in_rep.dim, x)
+        return lay.assemble(parts, x)
 
 
 class GatedNonlinearity(RepModule):
@@ -167,11 +167,18 @@ class GatedNonlinearity(RepModule):
         self._gated = torch.tensor(g_idx, dtype=torch.long)
         self._gate_of = torch.tensor(g_of, dtype=torch.long) + rep.dim
         self._free = torch.tensor([f[1] for f in free], dtype=torch.long)
+        # every coordinate of rep gated, in order (gates="all", or no trivial fields): the output is
+        # x[..., :D] times the gates spread over their fields' coordinates, no gather of x or assembly
+        self._all_gated = not free and g_idx == list(range(rep.dim))
+        self._spread = torch.tensor(g_of, dtype=torch.long)  # coordinate -> its gate (0..n-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(..., rep.dim + n)`` (fields, then the n gates) -> ``(..., rep.dim)``."""
         self._check_input(x)
         dev = x.device
+        D = self.out_rep.dim
+        if self._all_gated and D:  # one gate_fn per gate, not per coordinate
+            return x[..., :D] * self.gate_fn(x[..., D:])[..., self._spread.to(dev)]
         parts = []
         if self._gated.numel():
             parts.append((self._gated, x[..., self._gated.to(dev)] * self.gate_fn(x[..., self._gate_of.to(dev)])))

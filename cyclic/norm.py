@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._fields import FieldLayout, RepModule, assemble
+from ._fields import FieldLayout, RepModule
 from .reps import Rep
 
 __all__ = ["EquivariantBatchNorm", "EquivariantLayerNorm"]
@@ -131,12 +131,13 @@ class EquivariantBatchNorm(_FieldNorm):
         lead = x.shape[:-1]
         parts = []
         if t:
-            xt = x[..., lay.index["trivial"][:, 0].to(x.device)].reshape(-1, t)
+            # contiguous: F.batch_norm rounds a strided slice differently (one sample vs a batch)
+            xt = lay.gather(x, "trivial").reshape(-1, t).contiguous()
             y = F.batch_norm(xt, self.running_mean[:t], self.running_var[:t], w_t, b_t, self.training,
                              self.momentum, self.eps)
             parts.append((lay.index["trivial"], y.reshape(*lead, t)))
         if r:
-            xr = lay.gather(x, "regular").reshape(-1, r, self.u)
+            xr = lay.gather(x, "regular").reshape(-1, r, self.u).contiguous()
             y = F.batch_norm(xr, self.running_mean[t:], self.running_var[t:], w_r, b_r, self.training,
                              self.momentum, self.eps)
             parts.append((lay.index["regular"], y.reshape(*lead, r * self.u)))
@@ -155,7 +156,7 @@ class EquivariantBatchNorm(_FieldNorm):
                 scale = scale * w_n[i:i + n]
             parts.append((idx, (xf * scale[:, None]).flatten(-2)))
             i += n
-        return assemble(parts, self.in_rep.dim, x)
+        return lay.assemble(parts, x)
 
 
 class EquivariantLayerNorm(_FieldNorm):
@@ -190,7 +191,7 @@ class EquivariantLayerNorm(_FieldNorm):
         if D == 0:
             return x.clone()
         w_t, w_r, w_n, b_t, b_r = self._affine(x.dtype)
-        xt = x[..., lay.index["trivial"][:, 0].to(x.device)]  # (..., t)
+        xt = lay.gather(x, "trivial")[..., 0]  # (..., t)
         xr = lay.gather(x, "regular")  # (..., r, u)
         ns = t + r * self.u
         if ns:
@@ -220,4 +221,4 @@ class EquivariantLayerNorm(_FieldNorm):
                 yf = yf * w_n[i:i + n, None]
             parts.append((idx, yf.flatten(-2)))
             i += n
-        return assemble(parts, D, x)
+        return lay.assemble(parts, x)

@@ -485,3 +485,29 @@ def test_float32_modules_on_float32_input():
         assert err <= 1e-5, (type(m).__name__, err)
         assert m.check_equivariance(dtype=torch.float32).max_rel <= 1e-5
         assert math.isfinite(err)
+
+
+@pytest.mark.parametrize("u", [3, 4, 6, 8])
+@pytest.mark.parametrize("spec", ["8xreg", "5x0", "3x1 + 1x0 + 2x1", "2x0 + 1x1 + 2xreg + 1xR2", "1xreg + 2x0 + 1xreg"])
+def test_field_layout_views_and_concatenation_equal_the_gather(u, spec):
+    """``FieldLayout.gather`` slices the categories that are one contiguous run (``span``) and
+    ``FieldLayout.assemble`` concatenates tiling runs: both give exactly the tensors of the
+    generic index gather / :func:`assemble`, for contiguous and interleaved layouts alike."""
+    from cyclic._fields import CATEGORIES, FieldLayout, assemble
+    rep = Rep(spec, u)
+    lay = FieldLayout(rep)
+    x = randn((3, 2, rep.dim), seed=u)
+    parts = []
+    for c in CATEGORIES:
+        if not lay.count(c):
+            continue
+        idx = lay.index[c]
+        ref = x[..., idx.reshape(-1)].unflatten(-1, tuple(idx.shape))
+        assert torch.equal(lay.gather(x, c), ref)
+        if c in lay.span:
+            a, b = lay.span[c]
+            assert torch.equal(idx.reshape(-1), torch.arange(a, b))
+        parts.append((idx, 2.0 * ref.flatten(-2)))
+    for order in (parts, parts[::-1]):
+        assert torch.equal(lay.assemble(order, x), assemble(order, rep.dim, x))
+    assert torch.equal(lay.assemble(parts, x), 2.0 * x)
