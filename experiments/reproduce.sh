@@ -330,7 +330,7 @@ case "${QUEUE:-all}" in
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-s{0,1} ;;
   tasks-teacher-anchor-near-open) tasks_new_teacher_anchor_near_open 0 & tasks_new_teacher_anchor_near_open 1 & wait
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-open-s{0,1} ;;
-  tasks-axis-backbone) axis_backbone && { tasks_new_axis_backbone 0 & tasks_new_axis_backbone 1 & wait; }
+  tasks-axis-backbone) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone $s & done; wait; }
     axis_first_frames all-grounded-axis-hint-axisbb-objects-teacher-anchor-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
