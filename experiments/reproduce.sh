@@ -212,6 +212,9 @@ axis_backbone() {
     --eval-data data/{place,pick_place,stack,align}-heldout-absolute --steps 2000 --seed 0 --threads 1 \
     --axis-weight 1 --out checkpoints/backbone-all-absolute-axis.safetensors > runs/backbone-all-absolute-axis.log 2>&1
 }
+# the current recipe on the axis-pretrained backbone
+tasks_new_axis_backbone_plain() { new_runs axisbb "--backbone checkpoints/backbone-all-absolute-axis.safetensors" \
+  validation "$@"; }
 # per-object pools, the head on true-axis hints, the yaw from the hint's, on the axis-pretrained backbone
 tasks_new_axis_backbone() {
   new_runs axisbb-objects-teacher-anchor \
@@ -330,6 +333,8 @@ case "${QUEUE:-all}" in
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-s{0,1} ;;
   tasks-teacher-anchor-near-open) tasks_new_teacher_anchor_near_open 0 & tasks_new_teacher_anchor_near_open 1 & wait
     axis_first_frames all-grounded-axis-hint-objects-teacher-anchor-near-open-s{0,1} ;;
+  tasks-axis-backbone-plain) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_plain $s & done; wait; }
+    axis_first_frames all-grounded-axis-hint-axisbb-s{0,1} ;;
   tasks-axis-backbone) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone $s & done; wait; }
     axis_first_frames all-grounded-axis-hint-axisbb-objects-teacher-anchor-s{0,1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
@@ -339,7 +344,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -239,6 +239,8 @@ VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recip
                     "the same + `--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20 --axis-near-open`"),
                    ("grounded-axis-hint-objects-teacher-anchor-near-open", "-validation-oracle",
                     "diagnostic: that, evaluated with the TRUE axes (`eval.py --axis-oracle`)"),
+                   ("grounded-axis-hint-axisbb", "-validation",
+                    "the current recipe on the axis-pretrained backbone (`pretrain_backbone --axis-weight 1`)"),
                    ("grounded-axis-hint-axisbb-objects-teacher-anchor", "-validation",
                     "the same + `--axis-objects --axis-teacher --yaw-hint-anchor` on the axis-pretrained backbone "
                     "(`pretrain_backbone --axis-weight 1`)"),
