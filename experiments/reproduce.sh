@@ -219,7 +219,7 @@ tasks_new_axis_backbone_plain() { new_runs axisbb "--backbone checkpoints/backbo
 tasks_new_axis_backbone() {
   new_runs axisbb-objects-teacher-anchor \
     "--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors" \
-    validation "$@"; }
+    both "$@"; }
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
