@@ -211,7 +211,10 @@ ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (a
                  ("grounded-axis-hint-yrel", "EquiVLA, current recipe + the yaw as a turn from the gripper's "
                                              "(`--yaw-relative`; not adopted: worse on the validation scenes)"),
                  ("grounded-axis-hint-anchor", "EquiVLA, current recipe + the yaw as a turn from the hint's "
-                                               "(`--yaw-hint-anchor`; not adopted: worse on the validation scenes)"))
+                                               "(`--yaw-hint-anchor`; not adopted: worse on the validation scenes)"),
+                 ("grounded-axis-hint-axisbb-objects-teacher-anchor",
+                  "EquiVLA, current recipe on the axis-pretrained backbone + `--axis-objects --axis-teacher "
+                  "--yaw-hint-anchor` (best on the validation scenes)"))
 # the same policies on the validation scenes (900,000+), where the recipe's choices are made:
 # result-file suffix after the run name -> what differs
 VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recipe"),
