@@ -219,7 +219,14 @@ tasks_new_axis_backbone_plain() { new_runs axisbb "--backbone checkpoints/backbo
 tasks_new_axis_backbone() {
   new_runs axisbb-objects-teacher-anchor \
     "--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors" \
-    both "$@"; }
+    both "$@"
+  local s f
+  for s in "$@"; do  # the align failure modes on the validation scenes
+    f="$R/failures-all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s-align.jsonl"
+    [ -s "$f" ] || { python3 -m experiments.diagnostics.failure_modes \
+      --run runs/all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s --task align --episodes 50 \
+      --seed-base 900000 > "$f.tmp" && mv "$f.tmp" "$f"; }
+  done; }
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
