@@ -221,7 +221,10 @@ tasks_new_axis_backbone() {
     "--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors" \
     both "$@"
   local s f
-  for s in "$@"; do  # the align failure modes on the validation scenes
+  for s in "$@"; do  # align with the true axes (an upper bound), and its failure modes, on the validation scenes
+    result "$R/success-all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s-validation-oracle-align.json" success \
+      --run runs/all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s --tasks align --episodes 50 --workers 1 \
+      --seed-base 900000 --axis-oracle
     f="$R/failures-all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s-align.jsonl"
     [ -s "$f" ] || { python3 -m experiments.diagnostics.failure_modes \
       --run runs/all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s --task align --episodes 50 \
