@@ -397,6 +397,13 @@ def _true_axes(focus_axis, device):
     return values, torch.isfinite(fa).all(-1) & (values.abs().sum(-1) > 0)
 
 
+def _holding(state_raw: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: the gripper holds something, ``HOLD_WIDTH[0] < width < HOLD_WIDTH[1]`` with
+    the finger width at ``state_raw[:, 5]`` (``sim.STATE_REP``; an invariant)."""
+    w = state_raw[:, 5]
+    return (w > HOLD_WIDTH[0]) & (w < HOLD_WIDTH[1])
+
+
 def _point_loss(pred, s_raw, focus_xy, focus_near: float, device):
     """Half the squared error per point of predicted points ``pred`` ``(B, 4)`` (object,
     destination; units of ``FOCUS_SCALE`` m) against ``focus_xy`` ``(B, 2, 2)`` metres: a plain
@@ -807,8 +814,7 @@ class Policy(nn.Module):
             e = torch.atan2(rel[..., 1], rel[..., 0]).abs() * (90.0 / math.pi)       # degrees in [0, 90]
             w = (e / axis_near).clamp(max=1.0)
             if axis_near_open:
-                wd = s_raw[:, 5]
-                w = torch.where(((wd > HOLD_WIDTH[0]) & (wd < HOLD_WIDTH[1]))[:, None], torch.ones_like(w), w)
+                w = torch.where(_holding(s_raw)[:, None], torch.ones_like(w), w)
             w = w * ok
             return (se * w).sum() / (2 * w.sum()).clamp_min(1e-6)
         return (se * ok).sum() / (2 * ok.sum()).clamp_min(1)
@@ -895,9 +901,7 @@ class Policy(nn.Module):
             return None
         if extra is None or extra.shape[-1] < 8:
             raise ValueError("yaw_hint_anchor needs the head's extra features with the yaw hints (axis_hint)")
-        w = state_raw[:, 5]
-        holding = ((w > HOLD_WIDTH[0]) & (w < HOLD_WIDTH[1]))[:, None]
-        h = torch.where(holding, extra[:, -6:-4], extra[:, -8:-6]).detach()
+        h = torch.where(_holding(state_raw)[:, None], extra[:, -6:-4], extra[:, -8:-6]).detach()
         return h / h.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
     def yaw_to_head(self, an: torch.Tensor, anchor) -> torch.Tensor:

@@ -156,13 +156,14 @@ def _axes_or_none(frames: dict, n: int):
     NaN, or ``None`` when the frames have none; wrong shapes raise."""
     if frames.get("focus_axis") is None:
         return None
-    a = torch.as_tensor(np.asarray(frames["focus_axis"]), dtype=torch.float32).clone()
+    from .policy import _true_axes  # the one rule of which rows are defined
+    a = torch.as_tensor(np.asarray(frames["focus_axis"]), dtype=torch.float32)
     if a.shape != (n, 2, 2):
         raise ValueError(f"frames['focus_axis'] must be (N, 2, 2) = ({n}, 2, 2), got {tuple(a.shape)}")
     if torch.isinf(a).any():
         raise ValueError("frames['focus_axis'] contains inf")
-    a[(a == 0).all(-1) | a.isnan().any(-1)] = float("nan")
-    return a
+    values, defined = _true_axes(a, "cpu")
+    return values.masked_fill(~defined[..., None], float("nan"))
 
 
 class _Frames(NamedTuple):
