@@ -18,6 +18,7 @@
 #   QUEUE=tasks-teacher bash experiments/reproduce.sh # only table 1b's --axis-teacher rows and their true-axes bound
 #   QUEUE=tasks-teacher-anchor bash experiments/reproduce.sh # the same + --axis-objects --yaw-hint-anchor
 #   QUEUE=tasks-teacher-anchor-near bash experiments/reproduce.sh # that + --axis-near 20
+#   QUEUE=tasks-axis-backbone-others bash experiments/reproduce.sh # the baseline and EquiActor on the axis backbone
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -230,6 +231,19 @@ tasks_new_axis_backbone() {
       --run runs/all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s --task align --episodes 50 \
       --seed-base 900000 > "$f.tmp" && mv "$f.tmp" "$f"; }
   done; }
+# the baseline and EquiActor with that recipe on the same backbone (the ordering of table 1b), on
+# the evaluation scenes; ONLY=baseline or ONLY=equiactor keeps one variant
+AXISBB_RECIPE="--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors"
+tasks_new_axis_backbone_others() {  # tasks_new_axis_backbone_others SEED...
+  local s v r
+  for s in "$@"; do
+    for v in ${ONLY:-baseline equiactor}; do
+      r=runs/all-$v-axis-hint-axisbb-objects-teacher-anchor-s$s
+      COMMON="" train $r --variant $v --seed $s $NEW_RECIPE $AXISBB_RECIPE || return 1
+      result "$R/success-$(basename $r).json" success --run $r --episodes 50 --workers 1
+    done
+  done
+}
 tasks_new_analyses() {  # the current recipe's validation scenes and epsilon_eq (tables 1b, 3)
   local s
   for s in 0 1; do
@@ -347,6 +361,7 @@ case "${QUEUE:-all}" in
     axis_first_frames all-grounded-axis-hint-axisbb-s{0,1} ;;
   tasks-axis-backbone) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone $s & done; wait; }
     axis_first_frames all-grounded-axis-hint-axisbb-objects-teacher-anchor-s{0,1} ;;
+  tasks-axis-backbone-others) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_others $s & done; wait; } ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -354,7 +369,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
