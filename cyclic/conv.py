@@ -62,7 +62,7 @@ stride offered), symmetric zero padding (any ``padding``, any ``kernel_size``: t
 grid is centred on the input grid).
 
 Cost: one ``conv2d`` call per forward with the stacked ``(F_out*u, C_in, ks, ks)`` kernel
-(built once per forward: ``torch.rot90`` of pixel kernels for u in {1, 2, 4}, one einsum
+(built once per forward under autograd, memoised in CPU inference: ``torch.rot90`` of pixel kernels for u in {1, 2, 4}, one einsum
 with the cached ``(u, ks*ks, n)`` matrices otherwise); ``bench/conv.py`` measures
 ~1.0-1.2x the time of an ``nn.Conv2d`` with the same channels.
 
@@ -92,6 +92,7 @@ from torch import nn
 from .check import check_equivariance as _check_equivariance
 from .group import check_element, check_int, check_order
 from .image import _coset, circular_mask, rotate_image
+from .linear import _memoised
 from .reps import Rep
 
 __all__ = ["LiftingConv2d", "GroupConv2d", "GroupPooling2d", "rotate_fields", "kernel_rotation_matrices",
@@ -313,11 +314,40 @@ class _RotConvBase(nn.Module):
                              f"axis -3), got shape {tuple(x.shape)}")
         return x.shape[:-3]
 
-    def _conv(self, x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    def _conv_weights(self) -> tuple:
+        """``(kernel, bias)`` of the one ``conv2d`` call: the stacked kernel of
+        :meth:`kernel` and the per-field bias repeated over the u channels of each field."""
+        return self.kernel(), None if self.bias is None else self.bias.repeat_interleave(self.u)
+
+    def _memo_tensors(self) -> list:
+        """What the conv weights are a deterministic function of: the parameters as the
+        forward reads them (through a parametrization, if any) and the buffers (a replaced
+        or mutated ``_rot`` invalidates the memo too)."""
+        params = self._parameters
+        if "weight" in params and "bias" in params:
+            return [params["weight"], params["bias"], *self._buffers.values()]
+        return [self.weight, self.bias, *self._buffers.values()]
+
+    def train(self, mode: bool = True):
+        """As ``nn.Module.train``; switching to eval mode also builds the inference memo of
+        the stacked kernel now (on the CPU), as escnn's ``R2Conv`` expands its filter on
+        ``.eval()``, so the first inference call does not pay for it."""
+        out = super().train(mode)
+        if not mode and self.weight.is_cpu:
+            with torch.no_grad():
+                _memoised(self, "conv", self._memo_tensors(), self._conv_weights)
+        return out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., in_channels, H, W)`` -> ``(..., out_fields * u, H', W')``: one ``conv2d``
+        with the stacked kernel.  Under autograd the kernel is rebuilt on every call; in CPU
+        inference it is memoised (:func:`cyclic.linear._memoised`: reused while every
+        parameter and buffer equals the snapshot it was built from, however it was changed)."""
         lead = self._check_input(x)
-        xb = x.reshape(-1, *x.shape[-3:])
-        b = None if self.bias is None else self.bias.repeat_interleave(self.u)
-        y = F.conv2d(xb, kernel, b, padding=self.padding)
+        kernel, b = _memoised(self, "conv", self._memo_tensors(), self._conv_weights)
+        if len(lead) == 1:
+            return F.conv2d(x, kernel, b, padding=self.padding)
+        y = F.conv2d(x.reshape(-1, *x.shape[-3:]), kernel, b, padding=self.padding)
         return y.reshape(*lead, *y.shape[-3:])
 
     def check_equivariance(self, size: int | None = None, batch: int = 2, elements=None, seed: int = 0,
@@ -390,10 +420,6 @@ class LiftingConv2d(_RotConvBase):
         """The stacked ``(out_fields * u, C, ks, ks)`` kernel: row ``o*u + k`` is R_k W[o]."""
         return self._rotate_stack(self.weight, None).flatten(0, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(..., C, H, W)`` -> ``(..., out_fields * u, H', W')`` (one conv2d call)."""
-        return self._conv(x, self.kernel())
-
 
 class GroupConv2d(_RotConvBase):
     """Regular -> regular group convolution over C_u.
@@ -436,10 +462,6 @@ class GroupConv2d(_RotConvBase):
         w = self._rotate_stack(w, 2)                         # rotate slice k by k
         ks = self.kernel_size
         return w.permute(0, 2, 1, 3, 4, 5).reshape(self.out_fields * self.u, self.in_channels, ks, ks)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(..., in_fields * u, H, W)`` -> ``(..., out_fields * u, H', W')`` (one conv2d call)."""
-        return self._conv(x, self.kernel())
 
 
 class GroupPooling2d(nn.Module):

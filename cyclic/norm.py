@@ -66,6 +66,10 @@ class _FieldNorm(RepModule):
             return None, None, None, None, None
         w, b = self.weight.to(dtype), self.bias.to(dtype)
         t, r = self.n_t, self.n_r
+        if not (t or self.n_n):  # purely regular: no slicing (fewer autograd nodes per call)
+            return None, w, None, None, b
+        if not (r or self.n_n):
+            return w, None, None, b, None
         return w[:t], w[t:t + r], w[t + r:], b[:t], b[t:]
 
     def _norm_fields(self, x):
@@ -107,6 +111,22 @@ class EquivariantBatchNorm(_FieldNorm):
         # only with sign/2-D fields, so a purely trivial / regular rep has BatchNorm1d's state_dict
         self.register_buffer("running_sq", torch.ones(self.n_n) if self.n_n else None)
         self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
+        # only sign / 2-D fields: one whole-tensor pass (see _norm_only); per coordinate (rep
+        # order) the position of its field in running_sq / weight, and the (D, n_n) matrix of
+        # 1/d_f that averages per-coordinate mean squares into per-field ones
+        self._norm_only = self.n_n > 0 and not (self.n_t or self.n_r)
+        if self._norm_only:
+            D, k = rep.dim, 0
+            field_of = torch.empty(D, dtype=torch.long)
+            for c in _NORM:
+                for coords in self.layout.index[c]:
+                    field_of[coords] = k
+                    k += 1
+            avg = torch.zeros(D, self.n_n)
+            avg[torch.arange(D), field_of] = 1.0
+            avg /= avg.sum(0, keepdim=True)
+            self.register_buffer("_field_of", field_of, persistent=False)
+            self.register_buffer("_field_avg", avg, persistent=False)
 
     def reset_running_stats(self) -> None:
         """Reset the running statistics: ``running_mean`` to 0, ``running_var`` and
@@ -122,12 +142,18 @@ class EquivariantBatchNorm(_FieldNorm):
         running statistics in eval mode."""
         self._check_input(x)
         lay, t, r = self.layout, self.n_t, self.n_r
-        if self.training and x[..., 0].numel() < 2 and (t or self.n_n):
+        if self.training and (t or self.n_n) and x.numel() < 2 * x.shape[-1]:
             raise ValueError(f"EquivariantBatchNorm needs more than one sample in training mode (leading dims "
                              f"{tuple(x.shape[:-1])}); use eval() for single samples")
         if self.training:
             self.num_batches_tracked += 1
         w_t, w_r, w_n, b_t, b_r = self._affine(x.dtype)
+        if self._norm_only:
+            return self._norm_only_forward(x, w_n)
+        if not (t or self.n_n):  # purely regular: BatchNorm1d on (N, r, u), one view each way
+            y = F.batch_norm(x.reshape(-1, r, self.u), self.running_mean, self.running_var, w_r, b_r,
+                             self.training, self.momentum, self.eps)
+            return y.view(x.shape)
         lead = x.shape[:-1]
         parts = []
         if t:
@@ -157,6 +183,23 @@ class EquivariantBatchNorm(_FieldNorm):
             parts.append((idx, (xf * scale[:, None]).flatten(-2)))
             i += n
         return lay.assemble(parts, x)
+
+    def _norm_only_forward(self, x: torch.Tensor, w_n) -> torch.Tensor:
+        """The rep has only sign / 2-D fields: the forward above in a few whole-tensor ops.
+        Per coordinate c the mean square over the batch q_c = E x_c^2, per field
+        s_f = sum_{c in f} q_c / d_f (one small matmul), and ``x * scale[field_of]`` -- the
+        same s_f, scales and running update as the per-category loop, up to float rounding."""
+        if self.training:
+            x2 = x.reshape(-1, x.shape[-1])
+            s = (x2 * x2).mean(0) @ self._field_avg.to(x.dtype)  # (n_n,)
+            with torch.no_grad():
+                self.running_sq.mul_(1 - self.momentum).add_(self.momentum * s.detach().to(self.running_sq.dtype))
+        else:
+            s = self.running_sq.to(x.dtype)
+        scale = torch.rsqrt(s + self.eps)
+        if w_n is not None:
+            scale = scale * w_n
+        return x * scale[self._field_of]
 
 
 class EquivariantLayerNorm(_FieldNorm):

@@ -7,6 +7,7 @@ orders, on random direct sums of trivial, sign, 2-D irreps, ``R_w`` blocks and r
 fields (seeded generator), with random leading shapes; float64 to 1e-9 (relative to the
 output's scale) and float32 spot checks to 1e-5.
 """
+import copy
 import math
 import random
 
@@ -244,6 +245,37 @@ def test_batch_norm_statistics_and_eval_uses_running_stats():
     torch.testing.assert_close(y2[:, 5:17].unflatten(-1, (2, u)),
                                (r - bn.running_mean[2:, None]) / torch.sqrt(bn.running_var[2:, None] + 1e-6))
     assert torch.equal(bn(x2[1]), y2[1])  # a single sample works in eval mode
+
+
+@pytest.mark.parametrize("u,spec", [(8, "2x1 + 1x4 + 3x3 + 1xR2 + 2x4"), (5, "3x1 + 2x2"), (6, "2x3 + 1xR1 + 1x1"),
+                                     (2, "3x1")])
+def test_batch_norm_norm_only_whole_tensor_path_equals_the_per_field_loop(u, spec):
+    """A rep of sign / 2-D fields only takes one whole-tensor pass (``_norm_only``); it gives
+    the per-category loop's outputs, running statistics and gradients (to float rounding), and
+    is exact for every g in train and eval mode."""
+    rep = Rep(spec, u)
+    fast = randomize(EquivariantBatchNorm(rep, momentum=0.3), 2, positive=("weight",)).double()
+    assert fast._norm_only
+    loop = copy.deepcopy(fast)
+    loop._norm_only = False
+    for step in range(3):
+        x = (randn((2, 9, rep.dim), seed=step) * 2 + 0.5).requires_grad_(True)
+        xl = x.detach().clone().requires_grad_(True)
+        y, yl = fast(x), loop(xl)
+        torch.testing.assert_close(y, yl, rtol=1e-12, atol=1e-12)
+        w = randn(y.shape, seed=50 + step)
+        (y * w).sum().backward(), (yl * w).sum().backward()
+        torch.testing.assert_close(x.grad, xl.grad, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(fast.weight.grad, loop.weight.grad, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(fast.running_sq, loop.running_sq, rtol=1e-12, atol=0)
+    assert_exact(copy.deepcopy(fast), rep, rep, (6,), 0, what="train")  # a copy: it updates running_sq
+    fast.eval(), loop.eval()
+    x = randn((4, rep.dim), seed=9)
+    torch.testing.assert_close(fast(x), loop(x), rtol=1e-12, atol=1e-12)
+    for lead in LEADS:
+        assert_exact(fast, rep, rep, lead, 0, what="eval")
+    fast.float()
+    torch.testing.assert_close(fast(x.float()), loop.float()(x.float()))
 
 
 @pytest.mark.parametrize("u", [1, 3, 4, 8])

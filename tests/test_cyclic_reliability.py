@@ -110,6 +110,29 @@ def test_memo_layernorm_and_fused_qkv_follow_inplace_mutation(how):
             assert torch.equal(y, fresh_like(m)(xi)), (type(m).__name__, how)
 
 
+@pytest.mark.parametrize("how", list(MUTATIONS))
+def test_memo_convolutions_follow_inplace_mutation(how):
+    """The convolutions' inference memo of the stacked kernel (pixel rot90 at C_4, the
+    steerable matrices at C_6): after any in-place change of a parameter the output equals a
+    fresh module's, and under autograd the kernel is rebuilt so gradients reach the weight."""
+    from cyclic import GroupConv2d, LiftingConv2d
+    for m, c in ((LiftingConv2d(3, 2, 4), 3), (GroupConv2d(2, 3, 4), 8), (LiftingConv2d(3, 2, 6), 3),
+                 (GroupConv2d(2, 3, 6), 12)):
+        randomize(m).eval()  # eval() builds the memo
+        assert m.__dict__.get("_cache"), type(m).__name__
+        x = torch.randn(2, c, 9, 9)
+        with torch.no_grad():
+            torch.testing.assert_close(m(x), F.conv2d(x, m.kernel(), m.bias.repeat_interleave(m.u), padding=1))
+            for p in m.parameters():
+                MUTATIONS[how](p, torch.randn_like(p))
+            y = m(x)
+            assert torch.equal(y, fresh_like(m)(x)), (type(m).__name__, m.u, how)
+        m.train()
+        m(x).square().sum().backward()
+        assert m.weight.grad is not None and m.weight.grad.abs().sum() > 0
+        assert m.__dict__.get("_cache") is None  # dropped under autograd
+
+
 def test_memo_load_state_dict_into_live_eval_module():
     lin = randomize(EquivariantLinear(Rep("2x0 + 1xreg + 1x1", 6), Rep("2xreg + 1xR2", 6))).eval()
     other = randomize(EquivariantLinear(Rep("2x0 + 1xreg + 1x1", 6), Rep("2xreg + 1xR2", 6)), seed=1)
