@@ -212,6 +212,10 @@ ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (a
                                              "(`--yaw-relative`; not adopted: worse on the validation scenes)"),
                  ("grounded-axis-hint-anchor", "EquiVLA, current recipe + the yaw as a turn from the hint's "
                                                "(`--yaw-hint-anchor`; not adopted: worse on the validation scenes)"),
+                 ("baseline-axis-hint-axisbb-objects-teacher-anchor",
+                  "GR00T-style baseline, the same recipe as the row below (axis-pretrained backbone, "
+                  "`--axis-objects --axis-teacher --yaw-hint-anchor`)"),
+                 ("equiactor-axis-hint-axisbb-objects-teacher-anchor", "baseline + EquiActor, the same recipe"),
                  ("grounded-axis-hint-axisbb-objects-teacher-anchor",
                   "EquiVLA, current recipe on the axis-pretrained backbone + `--axis-objects --axis-teacher "
                   "--yaw-hint-anchor` (best on the validation scenes)"))
@@ -248,7 +252,9 @@ VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recip
                     "the same + `--axis-objects --axis-teacher --yaw-hint-anchor` on the axis-pretrained backbone "
                     "(`pretrain_backbone --axis-weight 1`)"),
                    ("grounded-axis-hint", "-validation-n4", "the current recipe, re-planning every 4 steps "
-                                                            "(`eval.py --n-action-steps 4`; trained with 8)"))
+                                                            "(`eval.py --n-action-steps 4`; trained with 8)"),
+                   ("grounded-axis-hint-axisbb-objects-teacher-anchor", "-validation-n4",
+                    "the axis-backbone runs above, re-planning every 4 steps (`eval.py --n-action-steps 4`)"))
 
 
 def _table_all_tasks_validation(d: Path, tasks: tuple) -> None:
