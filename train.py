@@ -75,6 +75,9 @@ class Config:
     noise_samples: int = config_field(2, "(noise, flow time) draws per observation; the context is shared")
     lr: float = config_field(6e-4, "peak learning rate (AdamW, warmup then cosine)")
     weight_decay: float = config_field(1e-4, "AdamW weight decay")
+    ema: float = config_field(0.0, "decay of an exponential moving average of the trainable weights, updated after "
+                              "every step with decay min(EMA, (1 + t) / (10 + t)) at step t; the saved policy and "
+                              "the final evaluation use the average (0 = off)")
     warmup: int = config_field(100, "linear warmup steps")
     seed: int = config_field(0, "seed of the batches, noise and initialisation")
     out: str = config_field("runs/default", "run directory: config.json, policy/, checkpoint/, metrics.jsonl, eval.json")
@@ -151,6 +154,7 @@ TRAIN_RULES = {
     "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
+    "ema": ("real", (0.0, 0.99999)),
     "warmup": ("int", (0, None)), "seed": ("int", (0, 2**31 - 1)), "out": ("str", None), "resume": ("bool", None),
     "device": ("str", None), "bf16": ("bool", None), "ckpt_every": ("int", (1, None)), "log_every": ("int", (1, None)),
     "focus_weight": ("real", (0.0, None)), "focus_near": ("real", (0.0, 1.0)), "axis_near": ("real", (0.0, 90.0)),
@@ -450,7 +454,7 @@ def make_batch(dataset, feats, idx: np.ndarray, device) -> dict:
 
 
 def resume_or_build(cfg: Config, dataset, digest: str, device):
-    """``(policy, optimizer state or None, step)``: the latest checkpoint of ``cfg.out`` when
+    """``(policy, optimizer state or None, step, moving average or None)``: the latest checkpoint of ``cfg.out`` when
     there is one (its policy directory holds the frozen backbone, so a copied run directory
     resumes with nothing else at hand), else a new policy on the run's backbone.  A checkpoint
     of another architecture is refused, naming each difference."""
@@ -467,7 +471,7 @@ def resume_or_build(cfg: Config, dataset, digest: str, device):
         backbone = ensure_backbone(cfg)
         policy = Policy(dataclasses.replace(cfg.policy, backbone=backbone.config()), backbone)
         policy.fit_normalizer(dataset.state, dataset.actions)
-        return policy, None, 0
+        return policy, None, 0, None
     policy, optim_state, state = got
     old = policy.run_config.get("run", {})
     bad = [f"{k}: checkpoint has {old.get(k)!r}, this run asks for {getattr(cfg, k)!r}"
@@ -478,10 +482,14 @@ def resume_or_build(cfg: Config, dataset, digest: str, device):
     if bad:
         raise SystemExit(f"refusing to resume from {Path(cfg.out) / 'checkpoint'}: incompatible configuration\n  "
                          + "\n  ".join(bad))
+    if bool(cfg.ema) != (state.get("ema") is not None):
+        raise SystemExit(f"refusing to resume from {Path(cfg.out) / 'checkpoint'}: "
+                         + ("it keeps no moving average, and this run asks for --ema " + str(cfg.ema) if cfg.ema else
+                            f"it keeps a moving average (--ema {old.get('ema')}), and this run asks for none"))
     if state.get("data_digest") not in (None, digest):
         log("warning: the datasets differ from those this checkpoint was trained on (recollected?); "
             "continuing on the current ones")
-    return policy, optim_state, int(state["step"])
+    return policy, optim_state, int(state["step"]), state.get("ema")
 
 
 # ----------------------------------------------------------------------------- main
@@ -494,10 +502,18 @@ def lr_at(cfg: Config, step: int) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
 
 
+def ema_decay(cfg: Config, done: int) -> float:
+    """The moving average's decay after ``done`` steps: ``min(ema, (1 + done) / (10 + done))``
+    (short memory early, while the weights move fast)."""
+    return min(cfg.ema, (1 + done) / (10 + done))
+
+
 def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, digest: str, run_cfg: dict,
-               rank: int, world: int, device) -> None:
+               rank: int, world: int, device, ema: list | None = None) -> None:
     """Steps ``start .. steps``: seeded batches, flow-matching loss, clipped AdamW step (never a
-    non-finite one), a metrics line every ``log_every`` steps, a checkpoint every ``ckpt_every``."""
+    non-finite one), a metrics line every ``log_every`` steps, a checkpoint every ``ckpt_every``.
+    With ``ema`` (one tensor per trainable parameter) the moving average is updated after every
+    step, ``ema <- d ema + (1 - d) w`` with d = :func:`ema_decay`, and checkpointed with the rest."""
     from tqdm import tqdm
 
     from models.training import NonFiniteError, check_finite_step, keep_metrics_until, save_training_state
@@ -531,6 +547,9 @@ def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, dige
                 raise SystemExit(str(e))
             opt.step()
             done = step + 1
+            if ema is not None:
+                with torch.no_grad():
+                    torch._foreach_lerp_(ema, [p.detach() for p in trainable], 1.0 - ema_decay(cfg, done))
             bar.update(1)
             if done % cfg.log_every == 0 or done == cfg.steps:
                 lval = loss.detach()
@@ -545,7 +564,7 @@ def train_loop(cfg: Config, model, policy, opt, dataset, feats, start: int, dige
                     metrics.flush()
             if (done % cfg.ckpt_every == 0 or done == cfg.steps) and is_main():
                 try:  # refuses non-finite weights: the previous checkpoint stays the latest
-                    save_training_state(out, policy, opt, done, {"data_digest": digest}, run_cfg)
+                    save_training_state(out, policy, opt, done, {"data_digest": digest}, run_cfg, ema=ema)
                 except (NonFiniteError, ValueError) as e:
                     raise SystemExit(f"checkpoint of step {done} not written: {e}")
     finally:
@@ -614,7 +633,7 @@ def main(argv=None):
         digest = data_digest(dirs)
         log(f"data: {dataset.num_episodes} episodes, {len(dataset)} samples from {cfg.lerobot or ', '.join(tasks)}")
     with stages.stage("backbone"):  # new on the frozen backbone, or resumed with the checkpoint's backbone
-        policy, optim_state, start = resume_or_build(cfg, dataset, digest, device)
+        policy, optim_state, start, resumed_ema = resume_or_build(cfg, dataset, digest, device)
     with stages.stage("cache"):
         feats = feature_cache(cfg, policy, dataset, digest)
     policy.to(device)
@@ -626,9 +645,19 @@ def main(argv=None):
         opt.load_state_dict(optim_state)
         log(f"resumed from {out / 'checkpoint'} at step {start}")
     model = torch.nn.parallel.DistributedDataParallel(policy) if ddp else policy
+    ema = None
+    if cfg.ema:  # the checkpoint's average when resumed, else the initial weights
+        ema = ([e.to(device) for e in resumed_ema] if resumed_ema is not None
+               else [p.detach().clone() for p in trainable])
+        if [e.shape for e in ema] != [p.shape for p in trainable]:
+            raise SystemExit(f"the checkpoint's moving average has {len(ema)} tensors that do not match the "
+                             f"{len(trainable)} trainable parameters")
 
     with stages.stage("train", steps=cfg.steps - start):
-        train_loop(cfg, model, policy, opt, dataset, feats, start, digest, run_cfg, rank, world, device)
+        train_loop(cfg, model, policy, opt, dataset, feats, start, digest, run_cfg, rank, world, device, ema=ema)
+    if ema is not None:  # the saved policy and the final evaluation use the average
+        with torch.no_grad():
+            torch._foreach_copy_([p.data for p in trainable], ema)
     if is_main():
         with stages.stage("save"):
             policy.save_pretrained(out / "policy", extra={"run": run_cfg})

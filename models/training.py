@@ -7,6 +7,7 @@ Layout of a run's checkpoint directory ``OUT/checkpoint``::
     step-000250/              # one complete checkpoint, renamed into place when finished
         policy/               # models.policy.save_pretrained: config.json, model.safetensors, manifest.json
         optim.safetensors     # the optimizer's tensors (safeio digest)
+        ema.safetensors       # only with train.py --ema: the moving average of the trainable weights
         state.json            # step, training config, optimizer scalars and param groups, data digest
         manifest.json         # sizes + sha256 of optim.safetensors and state.json, written last
 
@@ -87,16 +88,19 @@ def latest_checkpoint(out) -> Path | None:
 
 
 def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: int, state: dict,
-                        run_config: dict) -> Path:
+                        run_config: dict, ema: list[torch.Tensor] | None = None) -> Path:
     """Write the checkpoint of ``step`` (see the module docstring) and make it the latest.
 
     ``state`` (JSON-serialisable: e.g. the data digest) is stored in ``state.json`` beside the
     step and the optimizer's scalars; ``run_config`` goes into the policy directory
-    (``policy.run_config`` after loading)."""
+    (``policy.run_config`` after loading); ``ema`` (one tensor per trainable parameter, in
+    ``policy.parameters()`` order) into ``ema.safetensors``."""
     root = Path(out) / CHECKPOINT_DIR
     root.mkdir(parents=True, exist_ok=True)
     flat, scalars, groups = _optim_tensors(opt)
     bad = [k for k, v in flat.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if ema is not None and not all(torch.isfinite(e).all() for e in ema):
+        bad.append("ema")
     if bad:
         raise NonFiniteError(f"refusing to checkpoint step {step}: optimizer state {bad[:3]} is not finite")
     prev = latest_checkpoint(out)
@@ -105,9 +109,13 @@ def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: i
     try:
         save_pretrained(policy, tmp / "policy", extra={"run": run_config})
         safeio.save_safetensors(tmp / "optim.safetensors", flat)
+        files = ["optim.safetensors", "state.json"]
+        if ema is not None:
+            safeio.save_safetensors(tmp / "ema.safetensors", {str(i): e.detach().cpu() for i, e in enumerate(ema)})
+            files.append("ema.safetensors")
         safeio.write_json(tmp / "state.json", {"step": int(step), "optim_scalars": scalars, "param_groups": groups,
                                                **state})
-        safeio.write_manifest(tmp, ["optim.safetensors", "state.json"], {"step": int(step), "format": FORMAT})
+        safeio.write_manifest(tmp, files, {"step": int(step), "format": FORMAT})
         final = root / name
         if final.exists():  # the same step saved again (a resumed run): only if it is ours
             if final == prev:
@@ -138,13 +146,18 @@ def save_training_state(out, policy: Policy, opt: torch.optim.Optimizer, step: i
 
 def load_training_state(out, device="cpu") -> tuple[Policy, dict, dict] | None:
     """``(policy, optimizer_state_dict, state)`` of the latest checkpoint of run ``out``, every
-    file verified (``safeio.IntegrityError`` names a corrupted one), or None without one."""
+    file verified (``safeio.IntegrityError`` names a corrupted one), or None without one.
+    ``state["ema"]``: the moving-average tensors (a list), or None when the run kept none."""
     d = latest_checkpoint(out)
     if d is None:
         return None
-    safeio.read_manifest(d)
+    manifest = safeio.read_manifest(d)
     policy = from_pretrained(d / "policy", device=device)
     state = safeio.read_json(d / "state.json", verify=True)
+    state["ema"] = None
+    if "ema.safetensors" in manifest.get("files", {}):
+        e, _ = safeio.load_safetensors(d / "ema.safetensors", device=str(device))
+        state["ema"] = [e[str(i)] for i in range(len(e))]
     flat, _ = safeio.load_safetensors(d / "optim.safetensors", device=str(device))
     per: dict = {}
     for key, v in list(flat.items()) + list(state.pop("optim_scalars").items()):

@@ -183,3 +183,63 @@ def test_empty_instruction_tokenizes_like_the_old_shared_memory_bug():
     a, b = tok.encode(["a" * 120]), tok.encode([""])
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
     assert np.asarray(a[1]).sum() == 1
+
+
+def _trainable(policy):
+    return [p.detach().clone() for p in policy.parameters() if p.requires_grad]
+
+
+def test_ema_update_resume_and_saved_policy(shared, tmp_path):
+    """--ema: the moving average follows ema <- d ema + (1 - d) w after every step
+    (d = min(ema, (1 + t) / (10 + t))), is checkpointed and restored on resume, and is what
+    the saved policy holds; an interrupted run ends with the uninterrupted run's average."""
+    import shutil
+
+    import safeio
+    from models.policy import from_pretrained
+    from models.training import latest_checkpoint
+
+    def ckpt(out):
+        d = latest_checkpoint(out)
+        e, _ = safeio.load_safetensors(d / "ema.safetensors")
+        return _trainable(from_pretrained(d / "policy")), [e[str(i)] for i in range(len(e))]
+
+    plain = tmp_path / "run-plain"  # first: the shared data, backbone and cache exist after it, so the
+    train.main(tiny_args(shared, plain, steps=1))  # runs below all start from the same initialisation
+    out = tmp_path / "run-ema"
+    train.main(tiny_args(shared, out, steps=1, ema=0.9))
+    w1, e1 = ckpt(out)
+    saved1 = _trainable(from_pretrained(out / "policy"))
+    assert all(torch_equal(a, b) for a, b in zip(saved1, e1))  # the saved policy is the average
+    assert any(not torch_equal(a, b) for a, b in zip(w1, e1))  # which is not the raw weights
+    shutil.rmtree(out / "policy")
+    train.main(tiny_args(shared, out, steps=2, ema=0.9))  # resumes at step 1
+    w2, e2 = ckpt(out)
+    d2 = train.ema_decay(train.Config(ema=0.9), 2)
+    assert d2 == 3 / 12
+    for a, b, w in zip(e2, e1, w2):
+        torch_close(a, d2 * b + (1 - d2) * w)
+    saved2 = _trainable(from_pretrained(out / "policy"))
+    assert all(torch_equal(a, b) for a, b in zip(saved2, e2))
+    straight = tmp_path / "run-ema-straight"
+    train.main(tiny_args(shared, straight, steps=2, ema=0.9))
+    for a, b in zip(_trainable(from_pretrained(straight / "policy")), saved2):
+        torch_close(a, b)
+    # the average and the flag must agree on resume, either way
+    with pytest.raises(SystemExit, match="keeps a moving average"):
+        train.main(tiny_args(shared, out, steps=3))
+    with pytest.raises(SystemExit, match="keeps no moving average"):
+        train.main(tiny_args(shared, plain, steps=2, ema=0.9))
+    for bad in ("1.5", "-0.1", "nan"):
+        with pytest.raises(SystemExit):
+            train.parse_args(["--ema", bad])
+
+
+def torch_equal(a, b):
+    import torch
+    return torch.equal(a, b)
+
+
+def torch_close(a, b):
+    import torch
+    torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
