@@ -151,7 +151,8 @@ tasks_new_others() {  # tasks_new_others SEED...: the baseline and EquiActor wit
 axis_first_frames() {  # axis_first_frames RUN...: the axis readout on the first frame of 40 align validation scenes
   local r
   for r in "$@"; do
-    [ -s "$R/grasp-yaw-first-$r.json" ] || { [ -d runs/$r ] && python3 -m experiments.diagnostics.grasp_yaw \
+    # only a finished run (a stopped one's latest checkpoint would be measured instead)
+    [ -s "$R/grasp-yaw-first-$r.json" ] || { [ -f runs/$r/policy/manifest.json ] && python3 -m experiments.diagnostics.grasp_yaw \
       --run runs/$r --first-frames 40 --seed-base 900000 > "$R/grasp-yaw-first-$r.json.tmp" \
       && mv "$R/grasp-yaw-first-$r.json.tmp" "$R/grasp-yaw-first-$r.json"; }
   done
