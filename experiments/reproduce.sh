@@ -233,6 +233,20 @@ tasks_new_axis_backbone() {
       --run runs/all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s --task align --episodes 50 \
       --seed-base 900000 > "$f.tmp" && mv "$f.tmp" "$f"; }
   done; }
+# epsilon_eq of the three variants on the axis backbone (table 3b), per seed, once all three are trained
+tasks_new_axis_backbone_eq() {  # tasks_new_axis_backbone_eq SEED...
+  local s v ok runs
+  for s in "$@"; do
+    ok=1 runs=""
+    for v in baseline-axis-hint equiactor-axis-hint grounded-axis-hint; do
+      [ -f runs/all-$v-axisbb-objects-teacher-anchor-s$s/policy/manifest.json ] || ok=0
+      runs="$runs --run runs/all-$v-axisbb-objects-teacher-anchor-s$s"
+    done
+    [ $ok = 1 ] && result "$R/equivariance-all-axisbb-s$s.json" equivariance $runs --observations 32 \
+      --plot "$R/equivariance_polar_all_axisbb_s$s.png"
+  done
+  return 0
+}
 # re-planning every 4 executed actions instead of the trained 8 (an inference setting, chosen on
 # the validation scenes), for the axis-backbone runs; SCENES=both: also the evaluation scenes
 tasks_new_axis_backbone_n4() {  # tasks_new_axis_backbone_n4 SEED...
@@ -377,7 +391,8 @@ case "${QUEUE:-all}" in
   tasks-axis-backbone) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone $s & done; wait; }
     axis_first_frames all-grounded-axis-hint-axisbb-objects-teacher-anchor-s{0,1} ;;
   tasks-axis-backbone-n4) tasks_new_axis_backbone_n4 ${SEEDS:-0 1} ;;
-  tasks-axis-backbone-others) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_others $s & done; wait; } ;;
+  tasks-axis-backbone-others) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_others $s & done; wait; }
+    tasks_new_axis_backbone_eq ${SEEDS:-0 1} ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)

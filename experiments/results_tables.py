@@ -436,12 +436,23 @@ def _table_equivariance(d: Path) -> None:
                       + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + " |")
 
 
+# table 3b's sets of four-task policies: result-file infix -> what they are
+EQUIVARIANCE_TASK_SETS = (("all", "The four-task policies of the current recipe (table 1b)"),
+                          ("all-axisbb", "The four-task policies on the axis-pretrained backbone with "
+                                         "`--axis-objects --axis-teacher --yaw-hint-anchor` (table 1b)"))
+
+
 def _table_equivariance_tasks(d: Path) -> None:
-    """Table 3b: epsilon_eq of the four-task current-recipe policies (table 1b), both seeds."""
-    rows = [(s, load(d, f"equivariance-all-s{s}.json")) for s in (0, 1)]
+    """Table 3b: epsilon_eq of the four-task policies (table 1b), both seeds, per set."""
+    for infix, title in EQUIVARIANCE_TASK_SETS:
+        _table_equivariance_set(d, infix, title)
+
+
+def _table_equivariance_set(d: Path, infix: str, title: str) -> None:
+    rows = [(s, load(d, f"equivariance-{infix}-s{s}.json")) for s in (0, 1)]
     if not any(j for _, j in rows):
         return
-    print("\nThe four-task policies of the current recipe (table 1b), C_8, 32 observations per seed:\n")
+    print(f"\n{title}, C_8, 32 observations per seed:\n")
     print("| method | seed | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) | x baseline |\n|---|---|---|---|---|")
     ratios = {}
     for s, j in rows:
