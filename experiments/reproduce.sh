@@ -20,6 +20,7 @@
 #   QUEUE=tasks-teacher-anchor-near bash experiments/reproduce.sh # that + --axis-near 20
 #   QUEUE=tasks-axis-backbone-others bash experiments/reproduce.sh # the baseline and EquiActor on the axis backbone
 #   QUEUE=tasks-axis-backbone-n4 bash experiments/reproduce.sh # those runs re-planning every 4 steps (SCENES=both: + evaluation scenes)
+#   QUEUE=tasks-axis-backbone-ema bash experiments/reproduce.sh # that recipe + --ema 0.999
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -260,6 +261,8 @@ tasks_new_axis_backbone_n4() {  # tasks_new_axis_backbone_n4 SEED...
   done
   return 0
 }
+# that recipe with an exponential moving average of the weights (train.py --ema 0.999), both scenes
+tasks_new_axis_backbone_ema() { new_runs axisbb-objects-teacher-anchor-ema "$AXISBB_RECIPE --ema 0.999" both "$@"; }
 # the baseline and EquiActor with that recipe on the same backbone (the ordering of table 1b), on
 # the evaluation scenes; ONLY=baseline or ONLY=equiactor keeps one variant
 AXISBB_RECIPE="--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors"
@@ -390,6 +393,7 @@ case "${QUEUE:-all}" in
     axis_first_frames all-grounded-axis-hint-axisbb-s{0,1} ;;
   tasks-axis-backbone) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone $s & done; wait; }
     axis_first_frames all-grounded-axis-hint-axisbb-objects-teacher-anchor-s{0,1} ;;
+  tasks-axis-backbone-ema) for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_ema $s & done; wait ;;
   tasks-axis-backbone-n4) tasks_new_axis_backbone_n4 ${SEEDS:-0 1} ;;
   tasks-axis-backbone-others) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_others $s & done; wait; }
     tasks_new_axis_backbone_eq ${SEEDS:-0 1} ;;
@@ -400,7 +404,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -218,7 +218,9 @@ ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (a
                  ("equiactor-axis-hint-axisbb-objects-teacher-anchor", "baseline + EquiActor, the same recipe"),
                  ("grounded-axis-hint-axisbb-objects-teacher-anchor",
                   "EquiVLA, current recipe on the axis-pretrained backbone + `--axis-objects --axis-teacher "
-                  "--yaw-hint-anchor` (best on the validation scenes)"))
+                  "--yaw-hint-anchor` (best on the validation scenes)"),
+                 ("grounded-axis-hint-axisbb-objects-teacher-anchor-ema",
+                  "EquiVLA, the same + a moving average of the weights (`--ema 0.999`)"))
 # the same policies on the validation scenes (900,000+), where the recipe's choices are made:
 # result-file suffix after the run name -> what differs
 VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recipe"),
@@ -253,6 +255,8 @@ VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recip
                     "(`pretrain_backbone --axis-weight 1`)"),
                    ("grounded-axis-hint", "-validation-n4", "the current recipe, re-planning every 4 steps "
                                                             "(`eval.py --n-action-steps 4`; trained with 8)"),
+                   ("grounded-axis-hint-axisbb-objects-teacher-anchor-ema", "-validation",
+                    "the axis-backbone runs above with a moving average of the weights (`train.py --ema 0.999`)"),
                    ("grounded-axis-hint-axisbb-objects-teacher-anchor", "-validation-n4",
                     "the axis-backbone runs above, re-planning every 4 steps (`eval.py --n-action-steps 4`)"))
 
