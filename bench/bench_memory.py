@@ -36,6 +36,9 @@ MODES = ("train", "infer")
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # this checkout
 
 
+# The child restates bench_e2e._proc_status_mib and bench.common.observations on purpose: it
+# must import nothing of this checkout's bench/ or models/, whose import would put this
+# checkout's code into the other checkout's measurement.
 def _status_mib(field: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:

@@ -260,7 +260,7 @@ def plot(rows: list, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    xkey = {"order": "u", "width": "width", "rows": "rows", "tokens": None, "batch": "batch"}
+    xkey = {"order": "u", "width": "width", "rows": "rows", "batch": "batch"}  # "tokens": per bench
     panels = []
     for r in rows:
         key = (r["bench"], r["sweep"])
@@ -269,7 +269,7 @@ def plot(rows: list, path: str) -> None:
     fig, axes = plt.subplots(2, len(panels), figsize=(3.1 * len(panels), 6), squeeze=False)
     for j, (b, s) in enumerate(panels):
         pts = [r for r in rows if (r["bench"], r["sweep"]) == (b, s)]
-        xk = xkey[s] or ("tokens" if b == "attention" else "top_tokens")
+        xk = xkey.get(s) or ("tokens" if b == "attention" else "top_tokens")
         xs = [r[xk] for r in pts]
         for i, metric in enumerate(("ms", "act_mib")):
             ax = axes[i][j]
@@ -280,7 +280,7 @@ def plot(rows: list, path: str) -> None:
             ax.set_xlabel(xk)
             ax.set_title(f"{b}: {'train step ms' if metric == 'ms' else 'activation MiB'}", fontsize=9)
             ax.grid(True, which="both", alpha=0.3)
-            if i == 0 and j in (0, len(panels) - 1) or (i == 0 and b != panels[j - 1][0]):
+            if i == 0 and (j == 0 or b != panels[j - 1][0]):  # one legend per bench, on its first panel
                 ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -324,9 +324,7 @@ class _RotConvBase(nn.Module):
         forward reads them (through a parametrization, if any) and the buffers (a replaced
         or mutated ``_rot`` invalidates the memo too)."""
         params = self._parameters
-        if "weight" in params and "bias" in params:
-            return [params["weight"], params["bias"], *self._buffers.values()]
-        return [self.weight, self.bias, *self._buffers.values()]
+        return [params[n] if n in params else getattr(self, n) for n in ("weight", "bias")] + list(self._buffers.values())
 
     def train(self, mode: bool = True):
         """As ``nn.Module.train``; switching to eval mode also builds the inference memo of

@@ -205,25 +205,25 @@ tasks_new_teacher_anchor_near_open() {
 # a four-task backbone pretrained with the named objects' long axes as well (--axis-weight 1; the
 # same frames, steps and seed as backbone-all-absolute), its held-out axis error logged on the first
 # frames of 30 align and stack episodes (seeds 850000+, unused elsewhere)
+AXIS_BACKBONE=checkpoints/backbone-all-absolute-axis.safetensors
+# the axis-backbone recipe: per-object pools, the head on true-axis hints, the yaw from the hint's
+AXISBB_RECIPE="--axis-objects --axis-teacher --yaw-hint-anchor --backbone $AXIS_BACKBONE"
 axis_backbone() {
   local t
   for t in align stack; do
     [ -f data/$t-heldout-absolute/index.json ] || python3 -m sim.collect --task $t --episodes 30 --control absolute \
       --out data/$t-heldout-absolute --workers 1 --seed-start 850000 || return 1
   done
-  [ -f checkpoints/backbone-all-absolute-axis.safetensors ] || python3 -m experiments.pretrain_backbone \
+  [ -f $AXIS_BACKBONE ] || python3 -m experiments.pretrain_backbone \
     --data data/{place,pick_place,stack,align}-absolute \
     --eval-data data/{place,pick_place,stack,align}-heldout-absolute --steps 2000 --seed 0 --threads 1 \
-    --axis-weight 1 --out checkpoints/backbone-all-absolute-axis.safetensors > runs/backbone-all-absolute-axis.log 2>&1
+    --axis-weight 1 --out $AXIS_BACKBONE > runs/backbone-all-absolute-axis.log 2>&1
 }
 # the current recipe on the axis-pretrained backbone
-tasks_new_axis_backbone_plain() { new_runs axisbb "--backbone checkpoints/backbone-all-absolute-axis.safetensors" \
-  validation "$@"; }
+tasks_new_axis_backbone_plain() { new_runs axisbb "--backbone $AXIS_BACKBONE" validation "$@"; }
 # per-object pools, the head on true-axis hints, the yaw from the hint's, on the axis-pretrained backbone
 tasks_new_axis_backbone() {
-  new_runs axisbb-objects-teacher-anchor \
-    "--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors" \
-    both "$@"
+  new_runs axisbb-objects-teacher-anchor "$AXISBB_RECIPE" both "$@"
   local s f
   for s in "$@"; do  # align with the true axes (an upper bound), and its failure modes, on the validation scenes
     result "$R/success-all-grounded-axis-hint-axisbb-objects-teacher-anchor-s$s-validation-oracle-align.json" success \
@@ -265,7 +265,6 @@ tasks_new_axis_backbone_n4() {  # tasks_new_axis_backbone_n4 SEED...
 tasks_new_axis_backbone_ema() { new_runs axisbb-objects-teacher-anchor-ema "$AXISBB_RECIPE --ema 0.999" both "$@"; }
 # the baseline and EquiActor with that recipe on the same backbone (the ordering of table 1b), on
 # the evaluation scenes; ONLY=baseline or ONLY=equiactor keeps one variant
-AXISBB_RECIPE="--axis-objects --axis-teacher --yaw-hint-anchor --backbone checkpoints/backbone-all-absolute-axis.safetensors"
 tasks_new_axis_backbone_others() {  # tasks_new_axis_backbone_others SEED...
   local s v r
   for s in "$@"; do

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -210,21 +211,21 @@ def test_ema_update_resume_and_saved_policy(shared, tmp_path):
     train.main(tiny_args(shared, out, steps=1, ema=0.9))
     w1, e1 = ckpt(out)
     saved1 = _trainable(from_pretrained(out / "policy"))
-    assert all(torch_equal(a, b) for a, b in zip(saved1, e1))  # the saved policy is the average
-    assert any(not torch_equal(a, b) for a, b in zip(w1, e1))  # which is not the raw weights
+    assert all(torch.equal(a, b) for a, b in zip(saved1, e1))  # the saved policy is the average
+    assert any(not torch.equal(a, b) for a, b in zip(w1, e1))  # which is not the raw weights
     shutil.rmtree(out / "policy")
     train.main(tiny_args(shared, out, steps=2, ema=0.9))  # resumes at step 1
     w2, e2 = ckpt(out)
     d2 = train.ema_decay(train.Config(ema=0.9), 2)
     assert d2 == 3 / 12
     for a, b, w in zip(e2, e1, w2):
-        torch_close(a, d2 * b + (1 - d2) * w)
+        torch.testing.assert_close(a, d2 * b + (1 - d2) * w, rtol=1e-6, atol=1e-7)
     saved2 = _trainable(from_pretrained(out / "policy"))
-    assert all(torch_equal(a, b) for a, b in zip(saved2, e2))
+    assert all(torch.equal(a, b) for a, b in zip(saved2, e2))
     straight = tmp_path / "run-ema-straight"
     train.main(tiny_args(shared, straight, steps=2, ema=0.9))
     for a, b in zip(_trainable(from_pretrained(straight / "policy")), saved2):
-        torch_close(a, b)
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
     # the average and the flag must agree on resume, either way
     with pytest.raises(SystemExit, match="keeps a moving average"):
         train.main(tiny_args(shared, out, steps=3))
@@ -234,12 +235,3 @@ def test_ema_update_resume_and_saved_policy(shared, tmp_path):
         with pytest.raises(SystemExit):
             train.parse_args(["--ema", bad])
 
-
-def torch_equal(a, b):
-    import torch
-    return torch.equal(a, b)
-
-
-def torch_close(a, b):
-    import torch
-    torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
