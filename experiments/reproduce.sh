@@ -21,6 +21,7 @@
 #   QUEUE=tasks-axis-backbone-others bash experiments/reproduce.sh # the baseline and EquiActor on the axis backbone
 #   QUEUE=tasks-axis-backbone-n4 bash experiments/reproduce.sh # those runs re-planning every 4 steps (SCENES=both: + evaluation scenes)
 #   QUEUE=tasks-axis-backbone-ema bash experiments/reproduce.sh # that recipe + --ema 0.999
+#   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -210,6 +211,19 @@ AXIS_BACKBONE=checkpoints/backbone-all-absolute-axis.safetensors
 AXISBB_RECIPE="--axis-objects --axis-teacher --yaw-hint-anchor --backbone $AXIS_BACKBONE"
 axis_backbone() {
   local t
+  # the absolute demonstrations and recovery demonstrations of the four tasks, as train.py's
+  # ensure_data collects them (a fresh clone has none: the earlier queues left them to train.py)
+  python3 -c "
+import pathlib, sim
+from sim.collect import collect
+from sim.env import scene_kwargs
+for t in ('place', 'pick_place', 'stack', 'align'):
+    for d, n, rec, s in ((f'data/{t}-absolute', 100, False, 0),
+                         (f'data/{t}-absolute-recovery', 50, True, sim.RECOVERY_SEED_BASE)):
+        if not (pathlib.Path(d) / 'index.json').exists():
+            print(collect(t, n, d, control='absolute', env_kwargs=scene_kwargs(), recovery=rec, seed_start=s,
+                          progress=False))
+" || return 1
   for t in align stack; do
     [ -f data/$t-heldout-absolute/index.json ] || python3 -m sim.collect --task $t --episodes 30 --control absolute \
       --out data/$t-heldout-absolute --workers 1 --seed-start 850000 || return 1
@@ -265,6 +279,20 @@ tasks_new_axis_backbone_n4() {  # tasks_new_axis_backbone_n4 SEED...
 tasks_new_axis_backbone_ema() { new_runs axisbb-objects-teacher-anchor-ema "$AXISBB_RECIPE --ema 0.999" both "$@"; }
 # the baseline and EquiActor with that recipe on the same backbone (the ordering of table 1b), on
 # the evaluation scenes; ONLY=baseline or ONLY=equiactor keeps one variant
+# the three variants with that recipe on a fraction of the demonstrations (FRACTION, default 0.25,
+# of each task's demos and recovery demos; the backbone is the same), on the evaluation scenes:
+# the ordering of table 1b where table 4 found EquiVLA ahead on `place`
+tasks_axis_backbone_fraction() {  # tasks_axis_backbone_fraction SEED...
+  local s v r f=${FRACTION:-0.25}
+  for s in "$@"; do
+    for v in ${ONLY:-grounded baseline equiactor}; do
+      r=runs/all-$v-axis-hint-axisbb-objects-teacher-anchor-f$f-s$s
+      COMMON="" train $r --variant ${v/grounded/equivla} --seed $s --data-fraction $f $NEW_RECIPE $AXISBB_RECIPE \
+        || return 1
+      result "$R/success-$(basename $r).json" success --run $r --episodes 50 --workers 1
+    done
+  done
+}
 tasks_new_axis_backbone_others() {  # tasks_new_axis_backbone_others SEED...
   local s v r
   for s in "$@"; do
@@ -396,6 +424,7 @@ case "${QUEUE:-all}" in
   tasks-axis-backbone-n4) tasks_new_axis_backbone_n4 ${SEEDS:-0 1} ;;
   tasks-axis-backbone-others) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_new_axis_backbone_others $s & done; wait; }
     tasks_new_axis_backbone_eq ${SEEDS:-0 1} ;;
+  tasks-axis-backbone-fraction) axis_backbone && { for s in ${SEEDS:-0 1}; do tasks_axis_backbone_fraction $s & done; wait; } ;;
   tasks-objects) tasks_new_objects 0 & tasks_new_objects 1 & wait; axis_first_frames all-grounded-axis-hint-objects-s{0,1} ;;
   tasks-b) tasks_setup; tasks_b; tasks_analyses ;;
   tasks-new) tasks_new 0 1 &   # the second queue waits for the backbone the first pretrains (written atomically)
@@ -403,7 +432,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
