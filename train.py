@@ -69,6 +69,9 @@ class Config:
     pretrain_scenes: int = config_field(3000, "extra single-frame scenes per task for pretraining (sim.collect.scene_frames)")
     pretrain_axis_weight: float = config_field(0.0, "weight of the named objects' long-axis objective in that "
                                                "pretraining (models.pretrain; 0 = positions only)")
+    patch_layout: str = config_field("square", "patch layout of the in-project ViT: square (the paper's grid) or "
+                                     "polar (cyclic.polar: n rings x n sectors, every C_u with u | n exact; "
+                                     "an existing --backbone must have it)")
     cache_dir: str = config_field("cache", "frozen-backbone feature cache, keyed by weights + data")
     steps: int = config_field(2000, "training steps")
     batch_size: int = config_field(64, "global batch size (divided among DDP processes)")
@@ -150,7 +153,7 @@ TRAIN_RULES = {
     "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
     "expert_yaw_rate": ("real", (0.0, None)),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
-    "pretrain_axis_weight": ("real", (0.0, None)),
+    "pretrain_axis_weight": ("real", (0.0, None)), "patch_layout": ("choice", ("square", "polar")),
     "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),
@@ -223,9 +226,16 @@ def check_paths(cfg: Config) -> None:
         raise SystemExit(f"--backbone {cfg.backbone} is a directory, not a .safetensors file")
     if Path(cfg.backbone).is_file():
         try:
-            safeio.read_safetensors_metadata(cfg.backbone)
+            meta = safeio.read_safetensors_metadata(cfg.backbone)
         except safeio.IntegrityError as e:
             raise SystemExit(f"--backbone: {e}")
+        vit = json.loads(meta.get("config") or "{}").get("vit")
+        have = (vit.get("layout") if isinstance(vit, dict) else None) or "square"
+        if have != cfg.patch_layout:
+            raise SystemExit(f"--backbone {cfg.backbone} has the {have} patch layout, this run asks for "
+                             f"--patch-layout {cfg.patch_layout}: pass another --backbone path (pretrained there)")
+    if cfg.patch_layout != "square" and cfg.encoder:
+        raise SystemExit("--patch-layout polar builds the in-project TinyViT; --encoder brings its own (square) one")
     if cfg.encoder:
         check_encoder(cfg)
     if cfg.lerobot:
@@ -382,6 +392,8 @@ def ensure_backbone(cfg: Config):
         frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
         log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
         encoder = {"vit": HFVisionEncoder(cfg.encoder)} if cfg.encoder else {}  # frozen: only the fusion trains
+        if cfg.patch_layout != "square":
+            encoder["layout"] = cfg.patch_layout
         bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log,
                                axis_weight=cfg.pretrain_axis_weight, **encoder)
         bb.save(path)

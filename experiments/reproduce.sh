@@ -22,6 +22,7 @@
 #   QUEUE=tasks-axis-backbone-n4 bash experiments/reproduce.sh # those runs re-planning every 4 steps (SCENES=both: + evaluation scenes)
 #   QUEUE=tasks-axis-backbone-ema bash experiments/reproduce.sh # that recipe + --ema 0.999
 #   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
+#   QUEUE=main-polar bash experiments/reproduce.sh # the main job on the polar patch layout (MAIN_BASELINE=1: + the baseline)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -205,7 +206,8 @@ tasks_new_teacher_anchor_near_open() {
     "--axis-objects --axis-teacher --yaw-hint-anchor --axis-near 20 --axis-near-open" "$@"; }
 # a four-task backbone pretrained with the named objects' long axes as well (--axis-weight 1; the
 # same frames, steps and seed as backbone-all-absolute), its held-out axis error logged on the first
-# frames of 30 align and stack episodes (seeds 850000+, unused elsewhere)
+# frames of 30 episodes of each task (seeds 850000+, unused elsewhere; the held-out sets only change
+# the logged error, not the weights)
 AXIS_BACKBONE=checkpoints/backbone-all-absolute-axis.safetensors
 # the axis-backbone recipe: per-object pools, the head on true-axis hints, the yaw from the hint's
 AXISBB_RECIPE="--axis-objects --axis-teacher --yaw-hint-anchor --backbone $AXIS_BACKBONE"
@@ -224,7 +226,7 @@ for t in ('place', 'pick_place', 'stack', 'align'):
             print(collect(t, n, d, control='absolute', env_kwargs=scene_kwargs(), recovery=rec, seed_start=s,
                           progress=False))
 " || return 1
-  for t in align stack; do
+  for t in align stack place pick_place; do
     [ -f data/$t-heldout-absolute/index.json ] || python3 -m sim.collect --task $t --episodes 30 --control absolute \
       --out data/$t-heldout-absolute --workers 1 --seed-start 850000 || return 1
   done
@@ -358,6 +360,28 @@ main_job() {
   result "$R/success-ablation-grounded-norec-s0.json" success --run runs/ablation-grounded-norec-s0 --episodes 50 --workers 1
 }
 
+# the main job on the polar patch layout (issue 21 item 3: every C_8 element an exact token
+# permutation), both seeds, its own backbone (pretrained by the seed-0 run; seed 1 waits for it),
+# then epsilon_eq; MAIN_BASELINE=1 adds the main job's configuration with the baseline variant
+# (the reference of the epsilon_eq ratio)
+POLAR_BACKBONE=checkpoints/backbone-scenes-polar.safetensors
+main_polar() {
+  main_one polar 0 --patch-layout polar --backbone $POLAR_BACKBONE & local first=$!
+  { while [ ! -f $POLAR_BACKBONE ] && kill -0 $first 2>/dev/null; do sleep 20; done
+    [ -f $POLAR_BACKBONE ] && main_one polar 1 --patch-layout polar --backbone $POLAR_BACKBONE; } &
+  wait
+  local s
+  for s in 0 1; do
+    [ -f runs/main-polar-s$s/policy/manifest.json ] && result "$R/equivariance-main-polar-s$s.json" equivariance \
+      --run runs/main-polar-s$s --observations 32
+  done
+  if [ "${MAIN_BASELINE:-0}" = 1 ]; then
+    main_one baseline 0 --variant baseline & main_one baseline 1 --variant baseline & wait
+    result "$R/equivariance-main-baseline-s0.json" equivariance --run runs/main-baseline-s0 --observations 32
+  fi
+  return 0
+}
+
 # Table 1f: single-task `align` runs (their own backbone, pretrained on align the first time),
 # with and without the long-axis readout; the failure-mode diagnostic runs the episodes
 # `eval.py success --seed-base 900000` runs (validation scenes) and measures each one.  No
@@ -397,6 +421,7 @@ align_job() {
 
 case "${QUEUE:-all}" in
   main) main_job ;;
+  main-polar) main_polar ;;
   narrow-new) narrow_new ;;
   align) align_job ;;
   a) place_setup; queue_a ;;
@@ -432,7 +457,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, main-polar, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -85,16 +85,25 @@ class TinyViT(nn.Module):
     ``patch_mask`` (B, N) bool replaces the embeddings of masked patches (True) by a learned
     mask token before the blocks (masked-patch pretraining, :mod:`models.pretrain`).
 
+    ``layout="polar"`` (issue 21, beyond the paper): the patches are those of the polar image
+    :func:`cyclic.polar_image` ``(B, 3, H, W)`` of the input (n rings x n sectors, the same N and
+    H), token ``i = ring * n + sector``, so every C_u with u | n acts on the tokens of the rolled
+    polar image by an exact permutation; :meth:`encode` runs the ViT on polar images directly
+    (frame averaging rolls one polar image, :func:`models.perceptor.frame_average`).
+
     >>> vit = TinyViT(image_size=32, patch=4, dim=16, depth=1, heads=2)
     >>> vit(torch.rand(2, 3, 32, 32)).shape, vit.grid
     (torch.Size([2, 64, 16]), 8)
     """
 
-    def __init__(self, image_size: int = 64, patch: int = 8, dim: int = 64, depth: int = 4, heads: int = 4):
+    def __init__(self, image_size: int = 64, patch: int = 8, dim: int = 64, depth: int = 4, heads: int = 4,
+                 layout: str = "square"):
         super().__init__()
+        from cyclic import check_layout
         if image_size % patch:
             raise ValueError(f"image_size={image_size} is not a multiple of patch={patch}")
         self.image_size, self.patch, self.dim, self.depth, self.heads = image_size, patch, dim, depth, heads
+        self.layout = check_layout(layout)
         self.grid = image_size // patch
         N = self.grid ** 2
         self.embed = nn.Conv2d(3, dim, patch, stride=patch)
@@ -104,11 +113,31 @@ class TinyViT(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def config(self) -> dict:
-        return dict(image_size=self.image_size, patch=self.patch, dim=self.dim, depth=self.depth, heads=self.heads)
+        cfg = dict(image_size=self.image_size, patch=self.patch, dim=self.dim, depth=self.depth, heads=self.heads)
+        if self.layout != "square":  # square backbones keep the metadata they had before the option
+            cfg["layout"] = self.layout
+        return cfg
 
-    def forward(self, x: torch.Tensor, patch_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def patch_pixels(self, x: torch.Tensor) -> torch.Tensor:
+        """What the patch embedding cuts into patches: the images ``x`` ``(B, 3, H, W)`` themselves
+        (square layout) or their polar images (polar layout); ``(B, 3, H, W)`` either way."""
+        self._check(x)
+        if self.layout == "polar":
+            from cyclic import polar_image
+            return polar_image(x, self.grid, self.patch)
+        return x
+
+    def _check(self, x):
         if x.ndim != 4 or x.shape[1] != 3 or x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
             raise ValueError(f"TinyViT expects images (B, 3, {self.image_size}, {self.image_size}), got {tuple(x.shape)}")
+
+    def forward(self, x: torch.Tensor, patch_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.encode(self.patch_pixels(x), patch_mask)
+
+    def encode(self, x: torch.Tensor, patch_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The ViT on :meth:`patch_pixels` output (for the polar layout: polar images, e.g. rolled
+        by :func:`cyclic.rotate_polar_image`) -> ``(B, N, dim)``."""
+        self._check(x)
         t = self.embed((x - 0.5) / 0.25).flatten(2).transpose(1, 2)  # (B, N, D), row-major
         if patch_mask is not None:
             t = torch.where(patch_mask[..., None], self.mask_token.to(t.dtype), t)
@@ -206,6 +235,8 @@ class Backbone(nn.Module):
         dim: fusion width (default: ``vit.dim``; a linear map is added when they differ).
         fusion_depth, heads, max_len: of the :class:`FusionTransformer` / :class:`Tokenizer`.
         wrist_grid: side of the pooled wrist-token grid (default 4 -> 16 tokens).
+        layout: patch layout of the default TinyViT (``"square"`` or ``"polar"``, :class:`TinyViT`);
+            ``.layout`` is the encoder's.
 
     Methods (shapes): ``vit(images (B,3,H,W)) -> (B, N, Dv)``; ``wrist_tokens(images) -> (B,
     wrist_grid**2, Dv)`` (ViT then average pooling, to keep the context short);
@@ -215,16 +246,20 @@ class Backbone(nn.Module):
 
     def __init__(self, vit: nn.Module | None = None, dim: int | None = None, fusion_depth: int = 2,
                  heads: int = 4, max_len: int = 16, wrist_grid: int = 4, image_size: int = 64, patch: int = 8,
-                 vit_dim: int = 64, vit_depth: int = 4):
+                 vit_dim: int = 64, vit_depth: int = 4, layout: str = "square"):
         super().__init__()
         if vit is None:
-            vit = TinyViT(image_size=image_size, patch=patch, dim=vit_dim, depth=vit_depth, heads=heads)
+            vit = TinyViT(image_size=image_size, patch=patch, dim=vit_dim, depth=vit_depth, heads=heads, layout=layout)
+        elif layout != "square":
+            raise ValueError("layout= builds the default TinyViT; a given patch encoder brings its own .layout")
         for a in ("grid", "dim", "image_size"):
             if not hasattr(vit, a):
                 raise ValueError(f"the patch encoder must have a .{a} attribute (see models.backbone docstring)")
         self.vit = vit
         self.dim = int(vit.dim if dim is None else dim)
         self.grid, self.image_size, self.vit_dim = int(vit.grid), int(vit.image_size), int(vit.dim)
+        #: the patch layout of the encoder's tokens (cyclic.LAYOUTS; encoders without one are square)
+        self.layout = getattr(vit, "layout", "square")
         self.wrist_grid = int(wrist_grid)
         self.tokenizer = Tokenizer(max_len)
         self.in_proj = nn.Identity() if self.dim == self.vit_dim else nn.Linear(self.vit_dim, self.dim)

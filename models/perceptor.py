@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cyclic import (EquivariantLinear, GroupPool, Rep, RegularLayerNorm, RegularLinear, align_all_tokens,
-                    patch_centers, rotate_all, rotate_image)
+                    rotate_all, rotate_image, token_centers)
 
 __all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP", "act_tokens",
            "patch_position_features", "POSITION_REP", "SpatialKeypoints", "RegularSpatialKeypoints",
@@ -23,14 +23,15 @@ __all__ = ["frame_average", "EquiPerceptor", "EquivariantAdapter", "ResidualMLP"
 POSITION_REP = "1xR1 + 1xR2 + 1xR3 + 4x0"
 
 
-def unit_patch_centers(n: int, dtype=torch.float32) -> torch.Tensor:
-    """``cyclic.patch_centers(n) / (n/2)``: ``(N, 2)`` token centres (x right, y up) in units of
-    the image half-width, so the grid spans [-1, 1]^2; rotating the grid by tau(g) rotates them
-    by R(g theta) (exactly for u | 4)."""
-    return (patch_centers(n) / (n / 2.0)).to(dtype)
+def unit_patch_centers(n: int, dtype=torch.float32, layout: str = "square") -> torch.Tensor:
+    """``cyclic.token_centers``: ``(N, 2)`` token centres (x right, y up) in units of the image
+    half-width -- ``cyclic.patch_centers(n) / (n/2)`` on the square grid (spanning [-1, 1]^2),
+    the ring/sector centres on the polar layout; rotating the grid by tau(g) rotates them by
+    R(g theta) (exactly for u | 4 on the square grid, for u | n on the polar one)."""
+    return token_centers(n, layout, dtype)
 
 
-def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
+def patch_position_features(n: int, dtype=torch.float32, layout: str = "square") -> torch.Tensor:
     """Polar Fourier features of the n x n patch centres, ``(N, 10)``, rep :data:`POSITION_REP`.
 
     With p_i the centre of token i (``cyclic.patch_centers``, x right, y up) scaled by 2/n,
@@ -44,7 +45,7 @@ def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
     over context tokens, so without it a token's position is only as recoverable as the frozen
     ViT keeps it in the features.
     """
-    p = unit_patch_centers(n, torch.float64)
+    p = unit_patch_centers(n, torch.float64, layout)
     r = p.norm(dim=1)
     phi = torch.atan2(p[:, 1], p[:, 0])
     cols = [r * torch.cos(phi), r * torch.sin(phi), r * torch.cos(2 * phi), r * torch.sin(2 * phi),
@@ -52,13 +53,18 @@ def patch_position_features(n: int, dtype=torch.float32) -> torch.Tensor:
     return torch.stack(cols, dim=1).to(dtype)
 
 
-def act_tokens(z: torch.Tensor, g: int, u: int, n: int, scheme: str = "consistent") -> torch.Tensor:
+def act_tokens(z: torch.Tensor, g: int, u: int, n: int, scheme: str = "consistent",
+               layout: str = "square") -> torch.Tensor:
     """``A(g) z = [tau~(g) (x) rho_reg(g)] z`` for regular tokens ``(..., N, C*u)``; ``scheme``:
     the scheme of tau~ (:data:`cyclic.grid.SCHEMES`; all agree on the quarter turns; with
-    ``"bilinear"`` the token part is the resampling ``T(-g)`` of :func:`cyclic.token_resampling`)."""
-    from cyclic import rotate_tokens
+    ``"bilinear"`` the token part is the resampling ``T(-g)`` of :func:`cyclic.token_resampling`);
+    ``layout="polar"``: tau is the exact sector shift (:func:`cyclic.rotate_polar_tokens`, no scheme)."""
+    from cyclic import rotate_polar_tokens, rotate_tokens
     C = z.shape[-1] // u
-    return rotate_tokens(Rep.regular(u, C).act(g, z), n, u, g, scheme=scheme)
+    z = Rep.regular(u, C).act(g, z)
+    if layout == "polar":
+        return rotate_polar_tokens(z, n, u, g)
+    return rotate_tokens(z, n, u, g, scheme=scheme)
 
 
 def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None, generator=None,
@@ -97,41 +103,79 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
         homomorphism (u | 4), approximately for C_8 (the defect of App. "Equivariance Analysis");
         with ``scheme="consistent"`` also exactly (to round-off) for g in the quarter-turn subgroup.
         ``z_inv`` ``(B, N, D)`` = mean_h f(h.x) (token-wise, unaligned, Eq. fa_inv): exactly invariant.
-    All |S| rotated copies go through the ViT in ONE batched call of B*|S| images.
+    All |S| rotated copies go through the ViT in ONE batched call of B*|S| images.  A polar patch
+    encoder (``vit.layout == "polar"``, issue 21) rolls one polar image instead, exactly
+    equivariant on all of C_u (``mask`` and ``scheme`` do not apply; :func:`_polar_frame_average`).
     """
     if top.ndim != 4:
         raise ValueError(f"frame_average expects top images (B, 3, H, W), got {tuple(top.shape)}")
     n = int(vit.grid)
     B = top.shape[0]
-    if subset is None:
-        elems = list(range(u))
-    elif isinstance(subset, int):
-        if not 1 <= subset <= u:
-            raise ValueError(f"stochastic frame averaging subset size must be in [1, {u}], got {subset}")
-        elems = sorted(torch.randperm(u, generator=generator)[:subset].tolist())
-    else:
-        elems = sorted({int(h) % u for h in subset})
+    if getattr(vit, "layout", "square") == "polar":
+        return _polar_frame_average(vit, top, u, n, subset, generator)
+    elems = _elements(u, subset, generator)
     if len(elems) == u:
         xs = rotate_all(top, u, mask=mask)  # (B, u, 3, H, W)
     else:  # rotate only the sampled elements (== rotate_all(top, u, mask=mask)[:, elems], bit exact)
         xs = torch.stack([rotate_image(top, h, u, mask=mask) for h in elems], 1)
     f = vit(xs.flatten(0, 1))  # ONE batched call: (B*|S|, N, D)
-    N, D = f.shape[-2], f.shape[-1]
-    if N != n * n:
-        raise ValueError(f"patch encoder returned {N} tokens, expected grid {n}x{n} = {n * n}")
+    if f.shape[-2] != n * n:
+        raise ValueError(f"patch encoder returned {f.shape[-2]} tokens, expected grid {n}x{n} = {n * n}")
     f = f.unflatten(0, (B, len(elems)))  # (B, |S|, N, D)
+    if len(elems) == u:  # all of C_u in one batched gather: aligned[:, h, i] = f_h[tau~(h)(i)]
+        return _lift(align_all_tokens(f, n, u, scheme=scheme), f, elems, u)
+    from cyclic import align_tokens
+    al = torch.stack([align_tokens(f[:, j], n, u, h, scheme=scheme) for j, h in enumerate(elems)], 1)
+    return _lift(al, f, elems, u)
+
+
+def _elements(u: int, subset, generator) -> list[int]:
+    """The group elements frame averaging visits (``subset`` as in :func:`frame_average`)."""
+    if subset is None:
+        return list(range(u))
+    if isinstance(subset, int):
+        if not 1 <= subset <= u:
+            raise ValueError(f"stochastic frame averaging subset size must be in [1, {u}], got {subset}")
+        return sorted(torch.randperm(u, generator=generator)[:subset].tolist())
+    return sorted({int(h) % u for h in subset})
+
+
+def _lift(al: torch.Tensor, f: torch.Tensor, elems: list[int], u: int):
+    """``(z_eq, z_inv)`` of Eqs. fa_equi / fa_inv from the encoder's tokens ``f`` ``(B, |S|, N, D)``
+    of the rotated copies ``elems`` and the same copies aligned, ``al[:, j, i] = f[:, j,
+    tau~(h_j)(i)]``; missing slots of a subset get the mean of the aligned copies."""
+    B, _, N, D = f.shape
     z_inv = f.mean(1)
     if len(elems) == u:
-        aligned = align_all_tokens(f, n, u, scheme=scheme)  # aligned[:, h, i] = f_h[tau~(h)(i)]
+        aligned = al
     else:
-        from cyclic import align_tokens
-        al = torch.stack([align_tokens(f[:, s], n, u, h, scheme=scheme) for s, h in enumerate(elems)], 1)
         aligned = al.mean(1, keepdim=True).expand(B, u, N, D).clone()
         aligned[:, elems] = al
     k = torch.arange(u, device=f.device)
     z_eq = aligned[:, (-k) % u]  # slot k holds h = -k  -> (B, u, N, D)
-    z_eq = z_eq.permute(0, 2, 3, 1).reshape(B, N, D * u) / u
-    return z_eq, z_inv
+    return z_eq.permute(0, 2, 3, 1).reshape(B, N, D * u) / u, z_inv
+
+
+def _polar_frame_average(vit, top: torch.Tensor, u: int, n: int, subset, generator):
+    """:func:`frame_average` for a polar patch encoder (``vit.layout == "polar"``, e.g.
+    ``TinyViT(layout="polar")``): the image is resampled ONCE to its polar image P
+    (``vit.patch_pixels``), the rotated copies are the exact column rolls
+    ``cyclic.rotate_polar_image(P, h)`` (no interpolation, no mask: P covers the inscribed disk
+    only) and copy h is aligned by the exact sector shift ``cyclic.align_all_polar_tokens``.  The
+    same Eqs. fa_equi / fa_inv; ``z_eq(roll_g P) = A(g) z_eq(P)`` holds exactly for EVERY g in
+    C_u (u must divide n), with ``A(g) = tau(g) (x) rho_reg(g)`` and tau the polar permutation."""
+    from cyclic import check_polar, polar_permutation, rotate_polar_image
+    check_polar(n, u)
+    elems = _elements(u, subset, generator)
+    P = vit.patch_pixels(top)  # (B, 3, H, W) polar
+    xs = torch.stack([rotate_polar_image(P, n, u, h) for h in elems], 1)
+    f = vit.encode(xs.flatten(0, 1))  # ONE batched call: (B*|S|, N, D)
+    if f.shape[-2] != n * n:
+        raise ValueError(f"patch encoder returned {f.shape[-2]} tokens, expected polar {n}x{n} = {n * n}")
+    f = f.unflatten(0, (top.shape[0], len(elems)))
+    tau = polar_permutation(n, u).to(f.device)[elems]  # (|S|, N)
+    al = torch.gather(f, 2, tau[None, :, :, None].expand_as(f))
+    return _lift(al, f, elems, u)
 
 
 def aligned_invariant(z_eq: torch.Tensor, u: int) -> torch.Tensor:
@@ -280,12 +324,12 @@ class SpatialKeypoints(nn.Module):
     hands the actor positions directly, a linear function away from "object minus gripper".
     """
 
-    def __init__(self, dim: int, keypoints: int, n: int):
+    def __init__(self, dim: int, keypoints: int, n: int, layout: str = "square"):
         super().__init__()
         self.keypoints, self.n = keypoints, n
         self.norm = nn.LayerNorm(dim)
         self.logits = nn.Linear(dim, keypoints)
-        self.register_buffer("pos", unit_patch_centers(n), persistent=False)
+        self.register_buffer("pos", unit_patch_centers(n, layout=layout), persistent=False)
 
     def weights(self, z):
         """``(B, N, K)``: the softmax over the N tokens ``z`` ``(B, N, D)`` of every keypoint channel."""
@@ -315,12 +359,12 @@ class RegularSpatialKeypoints(nn.Module):
     flattened (keypoint, coordinate, group slot): 2K regular fields.
     """
 
-    def __init__(self, fields: int, keypoints: int, u: int, n: int):
+    def __init__(self, fields: int, keypoints: int, u: int, n: int, layout: str = "square"):
         super().__init__()
         self.fields, self.keypoints, self.u, self.n = fields, keypoints, u, n
         self.norm = RegularLayerNorm(fields, u)
         self.logits = RegularLinear(fields, keypoints, u)
-        self.register_buffer("pos", unit_patch_centers(n), persistent=False)
+        self.register_buffer("pos", unit_patch_centers(n, layout=layout), persistent=False)
         th = -2 * torch.pi * torch.arange(u, dtype=torch.float64) / u
         rot = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
         self.register_buffer("rot", rot.float(), persistent=False)  # (u, 2, 2): R(-k theta)

@@ -469,7 +469,10 @@ class Policy(nn.Module):
         self.head_action_rep = Rep(YAW_RELATIVE_REP if self._anchored else c.action_rep, self.u)
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
-        K, n = int(c.keypoints), backbone.grid
+        K, n, lay = int(c.keypoints), backbone.grid, backbone.layout
+        if lay == "polar":  # every group element must be a sector shift of the polar tokens
+            from cyclic import check_polar
+            check_polar(n, self.u)
         # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
         # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
         # as their tokens are)
@@ -488,15 +491,15 @@ class Policy(nn.Module):
         if c.variant == "equivla":
             self.perceptor = EquiPerceptor(backbone, self.u, c.fields, inv_dim=c.inv_dim or None,
                                            aligned_context=c.grounding == "fused")
-            self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n) if K else None
+            self.keypoint_head = RegularSpatialKeypoints(c.fields, K, self.u, n, lay) if K else None
             self.token_gate = GroundedTokenGate(Dc, c.fields, self.u) if c.grounding == "fused" else None
-            self.ground_keypoints = SpatialKeypoints(Dc, K, n) if (K and c.grounding == "fused") else None
+            self.ground_keypoints = SpatialKeypoints(Dc, K, n, lay) if (K and c.grounding == "fused") else None
             self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=str(self.head_action_rep),
                                    context="equivariant", ctx_fields=c.fields, ctx_dim=self.perceptor.inv_dim,
                                    extra_rep=head_extra, **common)
         else:
             self.psi = ResidualMLP(D, Dc)
-            self.keypoint_head = SpatialKeypoints(Dc, K, n) if K else None
+            self.keypoint_head = SpatialKeypoints(Dc, K, n, lay) if K else None
             if c.variant == "equiactor":
                 self.actor = EquiActor(u=self.u, fields=c.fields, state_rep=c.state_rep, action_rep=str(self.head_action_rep),
                                        context="invariant", ctx_dim=Dc, extra_rep=head_extra, **common)
@@ -511,14 +514,14 @@ class Policy(nn.Module):
         if c.axis_objects:
             # one pool per named object; ONE map (regular fields -> 1xR2, or Dc -> 2) for both pools;
             # axis_scale (an invariant scalar) maps a pool's unit-grid position to FOCUS_SCALE units
-            self.axis_keypoints = SpatialKeypoints(Dc, 2, n)
+            self.axis_keypoints = SpatialKeypoints(Dc, 2, n, lay)
             self.axis_head = (EquivariantLinear(Rep.regular(self.u, c.fields), Rep("1xR2", self.u))
                               if c.variant == "equivla" else nn.Linear(Dc, 2))
             self.axis_scale = nn.Parameter(torch.ones(()))
         elif c.axis_aux:
             Ka = c.axis_attention or K
             if c.axis_attention:
-                self.axis_keypoints = SpatialKeypoints(Dc, Ka, n)
+                self.axis_keypoints = SpatialKeypoints(Dc, Ka, n, lay)
             if c.variant == "equivla":
                 self.axis_head = EquivariantLinear(Rep.regular(self.u, Ka * c.fields), Rep(AXIS_REP, self.u))
             else:
@@ -526,7 +529,7 @@ class Policy(nn.Module):
         if c.context_pos:
             # position of each top-image context token (patch_position_features): equivariant
             # (rep POSITION_REP -> regular fields) for EquiVLA, a plain linear map otherwise.
-            self.register_buffer("_pos_feats", patch_position_features(backbone.grid), persistent=False)
+            self.register_buffer("_pos_feats", patch_position_features(backbone.grid, layout=lay), persistent=False)
             if c.variant == "equivla":
                 self.ctx_pos = EquivariantLinear(Rep(POSITION_REP, self.u), Rep.regular(self.u, c.fields), bias=False)
             else:

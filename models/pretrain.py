@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cyclic import patch_centers, rotate_all
+from cyclic import rotate_all, token_centers
 
 from .backbone import Backbone
 
@@ -67,7 +67,8 @@ class PretrainHeads(nn.Module):
         self.recon = nn.Linear(bb.vit_dim, 3 * patch * patch)
         self.ground = nn.Sequential(nn.Linear(bb.dim, bb.dim), nn.GELU(), nn.Linear(bb.dim, 2))
         self.affine = nn.Linear(2, 2)
-        self.register_buffer("centers", patch_centers(bb.grid).float() / (bb.grid / 2))  # (N, 2) x right, y up
+        # (N, 2) token centres, x right, y up, image half-width 1 (square grid or polar layout)
+        self.register_buffer("centers", token_centers(bb.grid, bb.layout))
         # created last, and only when asked for: the default pretraining draws the same initial weights
         self.axis = nn.Sequential(nn.Linear(bb.dim, bb.dim), nn.GELU(), nn.Linear(bb.dim, 4)) if axis else None
 
@@ -352,7 +353,13 @@ def _batch_losses(bb: Backbone, heads: PretrainHeads, data: _Frames, batch: int,
     r = 0 if getattr(bb.vit, "frozen", False) else r  # a frozen encoder: no reconstruction
     rec, pred, logits, fused = _forward(bb, heads, x, w, [data.instr[i] for i in idx.tolist()], r, pm, bf16,
                                         not heatmap)
-    rec_loss = ((rec - _patchify(torch.cat([x[:r], w[:r]]), p)) ** 2).mean(-1)[pm].mean() if r else x.new_zeros(())
+    if r:  # the pixels the encoder cut into patches (a polar encoder's: the polar images)
+        seen = getattr(bb.vit, "patch_pixels", None)
+        imgs = torch.cat([x[:r], w[:r]])
+        target = _patchify(seen(imgs) if seen is not None else imgs, p)
+        rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
+    else:
+        rec_loss = x.new_zeros(())
     wts = _point_weights(data.focus[idx], None if data.grip is None else data.grip[idx], ground_near)
     g_loss, g_total = _grounding_losses(pred, logits, fxy, heads.centers, n, wts, heatmap)
     a_loss = None
