@@ -12,8 +12,9 @@ tokens works unchanged):
 * The **polar image** of a square image ``x`` ``(..., C, H, W)`` is ``P = polar_image(x, n, p)``
   ``(..., C, n*p, n*p)``: row ``a`` is the radius ``rho_a = (a + 1/2) / (n p)`` and column ``c``
   the angle ``phi_c = 2 pi (c + 1/2) / (n p)`` (counter-clockwise from the +x axis, x right,
-  y up, the image half-width = 1: the inscribed disk).  ``P[..., a, c] = x(rho_a cos phi_c,
-  rho_a sin phi_c)``, bilinear (``grid_sample``, ``align_corners=False``, zero padding).
+  y up, the image half-width = 1: the inscribed disk).  ``P[..., a, c] = x(s rho_a cos phi_c,
+  s rho_a sin phi_c)`` with ``s = 1 - 2/H`` (the samples keep a pixel clear of the image
+  edge), bilinear (``grid_sample``, ``align_corners=False``).
 * Token ``i = r * n + s`` (ring r outward, sector s counter-clockwise) is the ``p x p`` block
   of rows ``r p .. r p + p - 1`` and columns ``s p .. s p + p - 1``: a ViT's row-major patches
   of P.  Its centre (:func:`polar_centers`) is radius ``(r + 1/2) / n`` at angle
@@ -199,14 +200,17 @@ def polar_sample_points(n, p) -> torch.Tensor:
 
 def polar_image(x: torch.Tensor, n, p) -> torch.Tensor:
     """The polar image ``(..., C, n p, n p)`` of square images ``x`` ``(..., C, H, W)`` (floating
-    point; module docstring): bilinear samples at :func:`polar_sample_points`."""
+    point; module docstring): bilinear samples at :func:`polar_sample_points` times ``1 - 2/H``."""
     if not isinstance(x, torch.Tensor) or x.dim() < 3:
         raise ValueError(f"polar_image expects images (..., C, H, W), got {tuple(getattr(x, 'shape', ()))}")
     if x.shape[-1] != x.shape[-2]:
         raise ValueError(f"polar_image expects square images, got H = {x.shape[-2]}, W = {x.shape[-1]}")
     if not x.is_floating_point():
         raise ValueError(f"polar_image expects floating-point images, got {x.dtype}")
-    pts = polar_sample_points(n, p)
+    # scaled by (1 - 2/H): the outermost samples keep a pixel clear of the image edge, where
+    # bilinear interpolation mixes in the zero padding -- at the edge midpoints and not on the
+    # diagonals, a 45-degree asymmetry at the rim (of this sampling and of a resampled rotation)
+    pts = polar_sample_points(n, p) * (1 - 2 / x.shape[-1])
     m = pts.shape[0]
     # grid_sample's coordinates: x right, y DOWN (row 0 at the top), [-1, 1] over the image edges
     grid = torch.stack([pts[..., 0], -pts[..., 1]], -1).to(device=x.device, dtype=x.dtype)
