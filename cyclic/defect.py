@@ -17,7 +17,9 @@ nonzero_pairs as "k/u^2"), followed by ``scheme`` and ``max_rel_fro`` unless the
 ``paper`` and by ``per_element`` (a list of per-element dicts) with ``--per-element`` or
 ``--scheme all``.
 Computed by :func:`cyclic.grid.representation_defect` (Def. defect, Def. displacement,
-Prop. exact_cases (d)).  Defaults: the paper's grids, C_8, the paper's scheme.
+Prop. exact_cases (d)).  Defaults: the paper's grids, C_8, the paper's scheme.  ``--layout polar``
+prints the same columns for the polar layout of :mod:`cyclic.polar` (computed by
+:func:`cyclic.polar.polar_defect`; the order must divide every n).
 
 >>> rc = main(["--grid", "16", "--order", "8", "--json"])
 {"grid": 16, "order": 8, "tokens": 256, "delta_max": 3.1466, "max_mismatch": 80, "mismatch_fraction": 0.3125, "defect_fro": 12.6491, "nonzero_pairs": "34/64"}
@@ -43,6 +45,11 @@ per element g, n = 8, consistent ties (m(g, h) = #{i : tau~(g) tau~(h) i != tau~
 C_8 representation defect of bilinear token resampling (unit spacing; m = non-zero rows of D = T(h)T(g) - T(g+h))
    n      N  delta_max  max m      m/N  ||D||_F  nonzero pairs  max rel
    8     64     1.4497     64  100.00%   5.5373          16/64   0.6922
+>>> rc = main(["--grid", "8", "16", "--layout", "polar"])
+C_8 representation defect of the polar layout's sector shift (n rings x n sectors; delta in ring spacings)
+   n      N  delta_max  max m      m/N  ||D||_F  nonzero pairs  max rel
+   8     64     0.0000      0    0.00%   0.0000           0/64   0.0000
+  16    256     0.0000      0    0.00%   0.0000           0/64   0.0000
 """
 from __future__ import annotations
 
@@ -71,6 +78,8 @@ def _positive_int(what: str):
 
 
 def _title(scheme: str | None) -> str:
+    if scheme == "polar":
+        return "the polar layout's sector shift (n rings x n sectors; delta in ring spacings)"
     if scheme == "bilinear":
         return "bilinear token resampling (unit spacing; m = non-zero rows of D = T(h)T(g) - T(g+h))"
     return "nearest-neighbour token reassignment (unit spacing" + ("" if scheme is None else f", {scheme} ties") + ")"
@@ -106,6 +115,22 @@ def format_elements(rows: list[dict], grid: int, order: int, scheme: str) -> str
     return "\n".join(lines)
 
 
+def _polar(args, ap) -> int:
+    """``--layout polar``: :func:`cyclic.polar.polar_defect` per grid, as a table or JSON lines."""
+    from .polar import polar_defect
+    bad = [n for n in args.grid if n % args.order]
+    if bad:
+        ap.error(f"--layout polar: C_{args.order} does not act by a sector shift on {bad} sectors "
+                 f"(the order must divide n)")
+    rows = [polar_defect(n, args.order) for n in args.grid]
+    if args.json:
+        for r in rows:
+            print(json.dumps({k: r[k] for k in (*_KEYS, "layout", "max_rel_fro")}))
+        return 0
+    print(format_table(rows, args.order, "polar"))
+    return 0
+
+
 def main(argv=None) -> int:
     """Entry point; returns the exit status (argparse exits with 2 on bad arguments)."""
     ap = argparse.ArgumentParser(
@@ -123,7 +148,13 @@ def main(argv=None) -> int:
     ap.add_argument("--per-element", action="store_true",
                     help="also print the defect per group element g (for every grid)")
     ap.add_argument("--json", action="store_true", help="one JSON object per grid and line")
+    ap.add_argument("--layout", choices=("square", "polar"), default="square",
+                    help="patch layout: square (the paper's grid, the schemes above) or polar (cyclic.polar: n "
+                         "rings x n sectors, an exact sector shift for u | n; --scheme does not apply); "
+                         "default square")
     args = ap.parse_args(argv)
+    if args.layout == "polar":
+        return _polar(args, ap)
     schemes = ("paper",) + tuple(s for s in SCHEMES if s != "paper") if args.scheme == "all" else (args.scheme,)
     per_element = args.per_element or args.scheme == "all"
     blocks = []

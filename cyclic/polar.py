@@ -64,7 +64,7 @@ from .group import check_element, check_order
 
 __all__ = ["LAYOUTS", "check_layout", "check_polar", "polar_centers", "polar_permutation", "rotate_polar_tokens",
            "align_all_polar_tokens", "polar_sample_points", "polar_image", "rotate_polar_image",
-           "token_centers"]
+           "token_centers", "polar_defect"]
 
 #: the patch layouts: the square grid of :mod:`cyclic.grid` and this module's polar one
 LAYOUTS = ("square", "polar")
@@ -230,3 +230,27 @@ def rotate_polar_image(P: torch.Tensor, n, u, g) -> torch.Tensor:
     if not isinstance(P, torch.Tensor) or P.dim() < 2 or P.shape[-1] != P.shape[-2] or P.shape[-1] % n:
         raise ValueError(f"expected polar images (..., C, n p, n p) with n = {n}, got {tuple(getattr(P, 'shape', ()))}")
     return torch.roll(P, shifts=g * (P.shape[-1] // u), dims=-1)
+
+
+def polar_defect(n, u) -> dict:
+    """The representation defect of the polar token action, computed (not assumed) the way
+    :func:`cyclic.grid.representation_defect` computes the square grid's: ``delta_max`` = max over
+    g, i of ``|p_tau(g)(i) - R_g p_i|`` in units of the ring spacing 1/n (float64: round-off),
+    ``m(g, h) = #{i : tau(g) tau(h) i != tau(g + h) i}``, ``||D||_F = sqrt(2 max m)`` of the
+    permutation matrices' difference, ``nonzero_pairs`` = pairs (g, h) with m > 0.  The keys of
+    :meth:`cyclic.grid.DefectReport.as_dict` (+ ``layout``); ``ValueError`` unless u | n."""
+    u = check_order(u)
+    n = check_polar(n, u)
+    tau, c = _permutation(n, u), _centers(n)
+    delta = 0.0
+    for g in range(u):
+        th = 2 * math.pi * g / u
+        R = torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]], dtype=torch.float64)
+        delta = max(delta, float((c[tau[g]] - c @ R.T).norm(dim=1).max()) * n)
+    m = [[int((tau[g][tau[h]] != tau[(g + h) % u]).sum()) for h in range(u)] for g in range(u)]
+    mx = max(max(r) for r in m)
+    N = n * n
+    return {"grid": n, "order": u, "tokens": N, "delta_max": round(delta, 4), "max_mismatch": mx,
+            "mismatch_fraction": round(mx / N, 6), "defect_fro": round(math.sqrt(2 * mx), 4),
+            "nonzero_pairs": f"{sum(v > 0 for r in m for v in r)}/{u * u}", "max_rel_fro": round(math.sqrt(2 * mx / N), 4),
+            "layout": "polar"}

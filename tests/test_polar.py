@@ -224,3 +224,20 @@ def test_train_patch_layout_flag_is_checked_before_any_work(tmp_path, capsys):
         train.parse_args(args + ["--patch-layout", "hex"])
     assert "hex" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
+
+
+def test_defect_cli_polar_layout(capsys):
+    """``python3 -m cyclic.defect --layout polar``: the defect computed from the permutation tables
+    is zero for every u | n (odd and even), and an order that does not divide n is refused."""
+    import json
+
+    from cyclic.defect import main
+    main(["--grid", "6", "9", "12", "--order", "3", "--layout", "polar", "--json"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["grid"] for r in rows] == [6, 9, 12]
+    assert all(r["max_mismatch"] == 0 and r["delta_max"] == 0 and r["nonzero_pairs"] == "0/9" for r in rows)
+    main(["--grid", "8", "--layout", "polar"])
+    assert "0/64" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--grid", "6", "--order", "4", "--layout", "polar"])
+    assert "does not act by a sector shift" in capsys.readouterr().err
