@@ -351,8 +351,9 @@ def ensure_data(cfg: Config, tasks: list[str]) -> list[Path]:
                                      f"{yaw_rate or 0.0}: pass --data-dir elsewhere to collect a matching one")
             if have < n:
                 log(f"collecting {n} {'recovery ' if recovery else ''}demos of {t} into {d} ...")
-                summary = collect(t, n, d, control=cfg.policy.control, env_kwargs=kw, recovery=recovery,
-                                  seed_start=seed_start, yaw_rate=yaw_rate)
+                with torch.random.fork_rng(devices=[]):  # collecting here leaves the policy's init alone
+                    summary = collect(t, n, d, control=cfg.policy.control, env_kwargs=kw, recovery=recovery,
+                                      seed_start=seed_start, yaw_rate=yaw_rate)
                 log(json.dumps(summary))
     if dist.is_initialized():
         dist.barrier()
@@ -376,33 +377,42 @@ def ensure_backbone(cfg: Config):
     500000+), so that grounding finds the objects rather than the gripper (the demos' gripper
     sits on the object in most frames).  With ``--encoder`` the patch encoder is that frozen
     model and only the fusion side is pretrained (:mod:`models.pretrain`)."""
-    import sim
     from models.backbone import Backbone
     from models.encoders import HFVisionEncoder
-    from models.pretrain import pretrain_backbone
-    from sim.collect import pretraining_frames
 
     path = Path(cfg.backbone)
-    if is_main() and not path.exists():
-        log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
-        t0 = time.time()
-        demos = [str(d) for t in cfg.task_list() for d, _, recovery, _ in dataset_parts(cfg, t) if not recovery]
-        dataset = sim.data.DemoDataset(demos, horizon=cfg.policy.horizon, control=cfg.policy.control,
-                                       data_fraction=cfg.data_fraction)
-        frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
-        log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
-        encoder = {"vit": HFVisionEncoder(cfg.encoder)} if cfg.encoder else {}  # frozen: only the fusion trains
-        if cfg.patch_layout != "square":
-            encoder["layout"] = cfg.patch_layout
-        bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log,
-                               axis_weight=cfg.pretrain_axis_weight, **encoder)
-        bb.save(path)
+    # forked global RNG: pretraining here must not change the policy's initialisation, which
+    # then equals a rerun's that finds the backbone on disk (the same command, the same policy)
+    with torch.random.fork_rng(devices=[]):
+        if is_main() and not path.exists():
+            _pretrain_backbone_here(cfg, path)
     if dist.is_initialized():
         dist.barrier()
     try:  # with --encoder, the backbone's encoder is DIR's (its fingerprint checked), wherever it was built
         return Backbone.load(path, vit=HFVisionEncoder(cfg.encoder) if cfg.encoder else None).freeze()
     except (OSError, ValueError) as e:
         raise SystemExit(f"cannot use the backbone {path}: {e}")
+
+
+def _pretrain_backbone_here(cfg: Config, path: Path) -> None:
+    """:func:`ensure_backbone`'s pretraining of a missing backbone, saved to ``path``."""
+    import sim
+    from models.encoders import HFVisionEncoder
+    from models.pretrain import pretrain_backbone
+    from sim.collect import pretraining_frames
+    log(f"pretraining the frozen backbone ({cfg.pretrain_steps} steps) -> {path}")
+    t0 = time.time()
+    demos = [str(d) for t in cfg.task_list() for d, _, recovery, _ in dataset_parts(cfg, t) if not recovery]
+    dataset = sim.data.DemoDataset(demos, horizon=cfg.policy.horizon, control=cfg.policy.control,
+                                   data_fraction=cfg.data_fraction)
+    frames = pretraining_frames(dataset, cfg.pretrain_scenes, seed=cfg.seed)
+    log(f"  {len(frames['top'])} frames ({len(dataset.top)} from demos; the scenes took {time.time() - t0:.1f} s)")
+    encoder = {"vit": HFVisionEncoder(cfg.encoder)} if cfg.encoder else {}  # frozen: only the fusion trains
+    if cfg.patch_layout != "square":
+        encoder["layout"] = cfg.patch_layout
+    bb = pretrain_backbone(frames, steps=cfg.pretrain_steps, seed=cfg.seed, log=log,
+                           axis_weight=cfg.pretrain_axis_weight, **encoder)
+    bb.save(path)
 
 
 def feature_cache(cfg: Config, policy, dataset, digest: str) -> dict[str, torch.Tensor]:

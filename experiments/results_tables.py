@@ -493,6 +493,42 @@ def _table_group_order(d: Path) -> None:
         print(f"| C_{u} | {cell(success_of(d, run))} | {train_time(run)} |")
 
 
+# table 7's runs: the main job's configuration per patch layout and variant (run infix -> what it is)
+POLAR_RUNS = (("grounded", "EquiVLA, square grid (table 1e)"), ("polar", "EquiVLA, polar layout (`--patch-layout polar`)"),
+              ("baseline", "baseline, square grid (`--variant baseline`)"))
+
+
+def _table_polar(d: Path) -> None:
+    """Table 7: the main job on the polar patch layout against the square grid (success on both
+    scene sets, two seeds) and epsilon_eq with its ratio to the same configuration's baseline."""
+    if not any(load(d, f"success-main-polar-s{s}.json") for s in (0, 1)):
+        return
+    print("\n### 7. A polar patch layout: the main job, square grid against polar patches "
+          "(50 episodes per cell; Wilson 95% CI)\n")
+    print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
+          "|---|---|---|---|---|")
+    for k, name in POLAR_RUNS:
+        for s in (0, 1):
+            if load(d, f"success-main-{k}-s{s}.json"):
+                print(f"| {name} | {s} | {cell(success_of(d, f'main-{k}-s{s}-validation'))} | "
+                      f"{cell(success_of(d, f'main-{k}-s{s}'))} | {train_time(f'main-{k}-s{s}')} |")
+    for k, name in POLAR_RUNS:
+        if all(load(d, f"success-main-{k}-s{s}.json") for s in (0, 1)):
+            print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
+                  f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
+    rows = [(k, s, load(d, f"equivariance-main-{k}-s{s}.json")) for k, _ in POLAR_RUNS for s in (0, 1)]
+    rows = [(k, s, r) for k, s, j in rows if j for r in j["results"].values()]
+    if not rows:
+        return
+    base = next((r["mean"] for k, s, r in rows if k == "baseline" and s == 0), None)
+    print("\nepsilon_eq, C_8, 32 observations (x baseline: the seed-0 baseline's mean over this run's):\n")
+    print("| method | seed | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) | x baseline |\n|---|---|---|---|---|")
+    for k, s, r in rows:
+        ratio = "1" if k == "baseline" else (f"{base / r['mean']:.1f}x smaller" if base and r["mean"] > 0 else "-")
+        print(f"| {dict(POLAR_RUNS)[k]} | {s} | {r['mean']:.3f} +- {r['std']:.3f} | "
+              + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + f" | {ratio} |")
+
+
 def main():
     ap = argparse.ArgumentParser(prog="python3 -m experiments.results_tables",
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -522,6 +558,7 @@ def main():
     _table_sample_efficiency(d)
     _table_group_order(d)
     angle_table(d, "orientation", "6. Orientation shift (narrow-trained runs, -25..25 degrees, 10 episodes per angle)")
+    _table_polar(d)
     if a.plots is not None:
         for kind, title in (("rotation", "Table 2: rotation generalisation (trained narrow), 10 episodes per angle"),
                             ("orientation", "Table 6: orientation shift (trained narrow), 10 episodes per angle")):

@@ -235,3 +235,16 @@ def test_ema_update_resume_and_saved_policy(shared, tmp_path):
         with pytest.raises(SystemExit):
             train.parse_args(["--ema", bad])
 
+
+
+def test_same_policy_whether_data_and_backbone_were_made_in_process_or_found(tmp_path):
+    """A first run collects its data and pretrains its backbone in-process; the same command
+    rerun (into another --out) finds both on disk.  The two trained policies are identical: the
+    collection and the pretraining do not consume the global RNG the policy is initialised from."""
+    from safetensors.torch import load_file
+    own = {"data": str(tmp_path / "data"), "backbone": str(tmp_path / "bb.safetensors"), "cache": str(tmp_path / "cache")}
+    train.main(tiny_args(own, tmp_path / "first", steps=1))
+    train.main(tiny_args(own, tmp_path / "again", steps=1))
+    a = load_file(str(tmp_path / "first" / "policy" / "model.safetensors"))
+    b = load_file(str(tmp_path / "again" / "policy" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
