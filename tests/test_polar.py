@@ -241,3 +241,18 @@ def test_defect_cli_polar_layout(capsys):
     with pytest.raises(SystemExit):
         main(["--grid", "6", "--order", "4", "--layout", "polar"])
     assert "does not act by a sector shift" in capsys.readouterr().err
+
+
+def test_reassignment_error_command_measures_the_polar_layout(capsys):
+    """``experiments.diagnostics.reassignment_error --schemes polar`` (reduced: C_8, one scene, the
+    default 64 pixels, whose 8 x 8 polar grid carries C_8): the polar layout's tokens and chunk are exact on the quarter turns from both sources,
+    z_eq too, and the table names the row ``polar``."""
+    from scripts import load_script
+    main = load_script("experiments/diagnostics/reassignment_error.py").main
+    assert main(["--orders", "8", "--schemes", "polar", "--tasks", "pick_place", "--seeds", "0"]) == 0
+    import json
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [(r["scheme"], r["source"]) for r in rows] == [("polar", "sim"), ("polar", "image")]
+    for r in rows:
+        assert r["chunk_quarter_max"] <= 1e-5 and r["z_eq_quarter_max"] <= 1e-5 and r["z_al_quarter_max"] <= 1e-5
+        assert r["chunk_odd_mean"] > 1e-4

@@ -8,7 +8,10 @@ patch grid; the actor's and perceptor's weights perturbed by N(0, 0.1^2) so the
 zero-initialised gates and residuals are active; ``--weight-seed``) is built once per group
 order, and the same weights are run with each ``reassignment`` scheme
 (:data:`cyclic.grid.SCHEMES`: paper, consistent, bilinear).  ``--backbone PATH`` loads a
-pretrained frozen backbone instead of the random one (the heads stay random).
+pretrained frozen backbone instead of the random one (the heads stay random).  The pseudo-scheme
+``polar`` (``--schemes ... polar``) is the polar patch layout of :mod:`cyclic.polar` instead: a
+random polar backbone from the same seed, or ``--polar-backbone PATH`` (other weights than the
+square schemes', which share theirs; its tau is the exact sector shift).
 
 Scenes: ``--tasks`` x ``--seeds`` simulator resets.  The observation of the rotated scene is
 made in one of two ways (``--source``):
@@ -60,8 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python3 -m experiments.diagnostics.reassignment_error",
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--orders", type=int, nargs="+", default=[8, 16], help="group orders u (multiples of 4)")
-    ap.add_argument("--schemes", nargs="+", default=list(SCHEMES_DEFAULT), choices=SCHEMES,
-                    help="reassignment schemes (cyclic.grid.SCHEMES)")
+    ap.add_argument("--schemes", nargs="+", default=list(SCHEMES_DEFAULT), choices=SCHEMES + ("polar",),
+                    help="reassignment schemes (cyclic.grid.SCHEMES), or polar: the polar patch layout")
+    ap.add_argument("--polar-backbone", default="",
+                    help="with --schemes polar: a pretrained polar backbone file (default: random weights)")
     ap.add_argument("--source", nargs="+", default=["sim", "image"], choices=["sim", "image"],
                     help="how the rotated observation is made (module docstring)")
     ap.add_argument("--tasks", nargs="+", default=["pick_place", "stack", "place", "align"])
@@ -118,9 +123,11 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def measure(policy, observations: list[dict], noise: torch.Tensor) -> dict:
     """Per-element errors (module docstring) of ``policy`` on ``observations[g]`` (g = 0..u-1,
     observations[0] the unrotated scenes) -> ``{measure: [mean over scenes per g]}``."""
-    from cyclic import rotate_tokens
+    from cyclic import rotate_polar_tokens, rotate_tokens
     from models.perceptor import act_tokens, aligned_invariant
-    u, n, scheme = policy.u, policy.backbone.grid, policy.config.reassignment
+    u, n, scheme, layout = policy.u, policy.backbone.grid, policy.config.reassignment, policy.backbone.layout
+    move = ((lambda x, g: rotate_polar_tokens(x, n, u, g)) if layout == "polar" else
+            (lambda x, g: rotate_tokens(x, n, u, g, scheme=scheme)))
     o0 = observations[0]
     f0 = policy.encode_frames(o0["top"], o0["wrist"])
     a0 = policy.predict_action_chunk(o0, noise=noise)
@@ -130,8 +137,8 @@ def measure(policy, observations: list[dict], noise: torch.Tensor) -> dict:
         fg = policy.encode_frames(og["top"], og["wrist"])
         ag = policy.predict_action_chunk(og, noise=policy.rotate_noise(noise, g))
         res["chunk"].append(_rel(ag, policy.rotate_actions(a0, g)))
-        res["z_eq"].append(_rel(fg["z_eq"], act_tokens(f0["z_eq"], g, u, n, scheme=scheme)))
-        res["z_al"].append(_rel(aligned_invariant(fg["z_eq"], u), rotate_tokens(al0, n, u, g, scheme=scheme)))
+        res["z_eq"].append(_rel(fg["z_eq"], act_tokens(f0["z_eq"], g, u, n, scheme=scheme, layout=layout)))
+        res["z_al"].append(_rel(aligned_invariant(fg["z_eq"], u), move(al0, g)))
         res["z_inv"].append(_rel(fg["z_inv"], f0["z_inv"]))
     return {k: [float(v.mean()) for v in vals] for k, vals in res.items()}
 
@@ -167,7 +174,8 @@ def table(paths) -> str:
            "chunk, mean off the quarter turns (sim / image) | z_eq 45 deg (sim / image) | "
            "z_al 45 deg (sim / image) | z_inv 45 deg (sim / image) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
-    order = lambda key: (key[0], key[1] != "random", key[1], key[2], SCHEMES.index(key[3]))
+    rank = SCHEMES + ("polar",)
+    order = lambda key: (key[0], key[1] != "random", key[1], key[2], rank.index(key[3]))
     for (u, bb, ws, scheme), by in sorted(rows.items(), key=lambda kv: order(kv[0])):
         g, bb = u // 8, Path(bb).name
         sim, img = by.get("sim"), by.get("image")
@@ -200,19 +208,29 @@ def main(argv=None) -> int:
             obs["sim"] = sim_observations(a.tasks, a.seeds, size, u)
         ref = None
         for scheme in a.schemes:
-            policy = random_policy(u, scheme, backbone, a.weight_seed)
-            sd = policy.state_dict()
-            ref = ref or sd
-            if any(not torch.equal(sd[k], ref[k]) for k in ref):
-                raise RuntimeError("internal error: the schemes' policies do not share their weights")
+            if scheme == "polar":  # the polar layout: its own backbone, tau the exact sector shift
+                if a.polar_backbone:
+                    pb = Backbone.load(a.polar_backbone)
+                else:
+                    torch.manual_seed(a.weight_seed)
+                    pb = Backbone(image_size=a.image_size, patch=8, layout="polar")
+                if pb.layout != "polar":
+                    raise SystemExit(f"--polar-backbone {a.polar_backbone}: not a polar backbone")
+                policy = random_policy(u, "consistent", pb, a.weight_seed)
+            else:
+                policy = random_policy(u, scheme, backbone, a.weight_seed)
+                sd = policy.state_dict()
+                ref = ref or sd
+                if any(not torch.equal(sd[k], ref[k]) for k in ref):
+                    raise RuntimeError("internal error: the schemes' policies do not share their weights")
             if "image" in a.source:
                 base = obs["sim"][0] if "sim" in obs else sim_observations(a.tasks, a.seeds, size, 1)[0]
                 obs["image"] = [policy.rotate_observation(base, g) for g in range(u)]
             noise = torch.randn(scenes, *policy.chunk_shape, generator=torch.Generator().manual_seed(0))
             for source in a.source:
                 per = measure(policy, obs[source], noise)
-                print(json.dumps(summarise(u, scheme, source, scenes, per, a.weight_seed, a.backbone or "random")),
-                      flush=True)
+                bb = (a.polar_backbone or "random") if scheme == "polar" else (a.backbone or "random")
+                print(json.dumps(summarise(u, scheme, source, scenes, per, a.weight_seed, bb)), flush=True)
     return 0
 
 
