@@ -37,6 +37,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from cyclic import LAYOUTS
 from models import Policy, PolicyConfig, validate_config
 from models.loss_curve import write_loss_curve
 from models.policy import config_field
@@ -153,7 +154,7 @@ TRAIN_RULES = {
     "recovery_episodes": ("int", (0, 100_000)), "data_dir": ("str", None),
     "expert_yaw_rate": ("real", (0.0, None)),
     "backbone": ("str", None), "pretrain_steps": ("int", (1, None)), "pretrain_scenes": ("int", (1, None)),
-    "pretrain_axis_weight": ("real", (0.0, None)), "patch_layout": ("choice", ("square", "polar")),
+    "pretrain_axis_weight": ("real", (0.0, None)), "patch_layout": ("choice", LAYOUTS),
     "encoder": ("any", None),  # '' or a folder, checked by check_encoder
     "cache_dir": ("str", None), "steps": ("int", (1, None)), "batch_size": ("int", (1, None)),
     "noise_samples": ("int", (1, 1024)), "lr": ("real", (1e-12, None)), "weight_decay": ("real", (0.0, None)),

@@ -58,6 +58,7 @@ import json
 import sys
 
 from .grid import SCHEMES, exact_subgroup, representation_defect
+from .polar import LAYOUTS
 
 __all__ = ["main", "format_table"]
 
@@ -148,7 +149,7 @@ def main(argv=None) -> int:
     ap.add_argument("--per-element", action="store_true",
                     help="also print the defect per group element g (for every grid)")
     ap.add_argument("--json", action="store_true", help="one JSON object per grid and line")
-    ap.add_argument("--layout", choices=("square", "polar"), default="square",
+    ap.add_argument("--layout", choices=LAYOUTS, default="square",
                     help="patch layout: square (the paper's grid, the schemes above) or polar (cyclic.polar: n "
                          "rings x n sectors, an exact sector shift for u | n; --scheme does not apply); "
                          "default square")
