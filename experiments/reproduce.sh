@@ -23,6 +23,7 @@
 #   QUEUE=tasks-axis-backbone-ema bash experiments/reproduce.sh # that recipe + --ema 0.999
 #   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
 #   QUEUE=main-polar bash experiments/reproduce.sh # the main job on the polar patch layout (MAIN_BASELINE=1: + the baseline)
+#   QUEUE=main-square bash experiments/reproduce.sh # the main job (square grid) again, as table 7's same-code reference
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -422,6 +423,7 @@ align_job() {
 case "${QUEUE:-all}" in
   main) main_job ;;
   main-polar) main_polar ;;
+  main-square) for s in ${SEEDS:-0 1}; do main_one square $s & done; wait ;;  # the main job, square grid, this machine and code
   narrow-new) narrow_new ;;
   align) align_job ;;
   a) place_setup; queue_a ;;
@@ -457,7 +459,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, main-polar, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, main-polar, main-square, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
