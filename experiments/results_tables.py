@@ -494,7 +494,9 @@ def _table_group_order(d: Path) -> None:
 
 
 # table 7's runs: the main job's configuration per patch layout and variant (run infix -> what it is)
-POLAR_RUNS = (("grounded", "EquiVLA, square grid (table 1e)"), ("polar", "EquiVLA, polar layout (`--patch-layout polar`)"),
+POLAR_RUNS = (("grounded", "EquiVLA, square grid (table 1e)"),
+              ("square", "EquiVLA, square grid, rerun beside the polar runs (`QUEUE=main-square`)"),
+              ("polar", "EquiVLA, polar layout (`--patch-layout polar`)"),
               ("baseline", "baseline, square grid (`--variant baseline`)"))
 
 
