@@ -220,7 +220,11 @@ ALL_TASK_RUNS = (("baseline-axis-hint", "GR00T-style baseline, current recipe (a
                   "EquiVLA, current recipe on the axis-pretrained backbone + `--axis-objects --axis-teacher "
                   "--yaw-hint-anchor` (best on the validation scenes)"),
                  ("grounded-axis-hint-axisbb-objects-teacher-anchor-ema",
-                  "EquiVLA, the same + a moving average of the weights (`--ema 0.999`)"))
+                  "EquiVLA, the same + a moving average of the weights (`--ema 0.999`)"),
+                 ("baseline-axis-hint-axisbb-objects-teacher-anchor-f0.25",
+                  "GR00T-style baseline, the axis-backbone recipe on 25% of the demonstrations (`--data-fraction 0.25`)"),
+                 ("equiactor-axis-hint-axisbb-objects-teacher-anchor-f0.25", "baseline + EquiActor, the same on 25%"),
+                 ("grounded-axis-hint-axisbb-objects-teacher-anchor-f0.25", "EquiVLA, the same on 25%"))
 # the same policies on the validation scenes (900,000+), where the recipe's choices are made:
 # result-file suffix after the run name -> what differs
 VALIDATION_RUNS = (("grounded-axis-hint", "-validation", "EquiVLA, current recipe"),
