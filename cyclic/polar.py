@@ -189,13 +189,17 @@ def _sample_points(n: int, p: int) -> torch.Tensor:
     return rho[:, None, None] * cs[None, :, :]  # (m rows = radius, m cols = angle, 2 = (x, y))
 
 
-def polar_sample_points(n, p) -> torch.Tensor:
-    """``(n p, n p, 2)`` float64 sample points ``(x, y)`` of the polar image (module docstring;
-    x right, y up, image half-width 1)."""
+def _check_np(n, p) -> tuple[int, int]:
     n = check_polar(n)
     if isinstance(p, bool) or not isinstance(p, int) or p < 1:
         raise ValueError(f"polar layout: p (samples per token side) must be an int >= 1, got {p!r}")
-    return _sample_points(n, p).clone()
+    return n, p
+
+
+def polar_sample_points(n, p) -> torch.Tensor:
+    """``(n p, n p, 2)`` float64 sample points ``(x, y)`` of the polar image (module docstring;
+    x right, y up, image half-width 1)."""
+    return _sample_points(*_check_np(n, p)).clone()
 
 
 def polar_image(x: torch.Tensor, n, p) -> torch.Tensor:
@@ -210,7 +214,7 @@ def polar_image(x: torch.Tensor, n, p) -> torch.Tensor:
     # scaled by (1 - 2/H): the outermost samples keep a pixel clear of the image edge, where
     # bilinear interpolation mixes in the zero padding -- at the edge midpoints and not on the
     # diagonals, a 45-degree asymmetry at the rim (of this sampling and of a resampled rotation)
-    pts = polar_sample_points(n, p) * (1 - 2 / x.shape[-1])
+    pts = _sample_points(*_check_np(n, p)) * (1 - 2 / x.shape[-1])  # the cached points, not a copy: read only
     m = pts.shape[0]
     # grid_sample's coordinates: x right, y DOWN (row 0 at the top), [-1, 1] over the image edges
     grid = torch.stack([pts[..., 0], -pts[..., 1]], -1).to(device=x.device, dtype=x.dtype)

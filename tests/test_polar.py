@@ -256,3 +256,29 @@ def test_reassignment_error_command_measures_the_polar_layout(capsys):
     for r in rows:
         assert r["chunk_quarter_max"] <= 1e-5 and r["z_eq_quarter_max"] <= 1e-5 and r["z_al_quarter_max"] <= 1e-5
         assert r["chunk_odd_mean"] > 1e-4
+
+
+@pytest.mark.parametrize("n,u", [(8, 8), (6, 3), (6, 6), (8, 4)])
+def test_keypoint_readouts_on_the_polar_layout_exact_on_every_element(n, u):
+    """``RegularSpatialKeypoints`` (regular fields -> 2K regular fields) and ``SpatialKeypoints``
+    (invariant logits -> K rho_1 vectors) on polar token centres: exact for EVERY g of C_u (u | n),
+    odd and even orders, where the square grid is exact only on the quarter turns.  float32, the
+    reference precision (the position and rotation buffers are float32)."""
+    from cyclic import Rep
+    from models.perceptor import RegularSpatialKeypoints, SpatialKeypoints
+    torch.manual_seed(n + u)
+    reg = RegularSpatialKeypoints(3, 4, u, n, "polar")
+    inv = SpatialKeypoints(5, 3, n, "polar")
+    with torch.no_grad():
+        for mod in (reg, inv):
+            for prm in mod.parameters():
+                prm.add_(torch.randn(prm.shape) * 0.5)
+    z = torch.randn(2, n * n, 3 * u)
+    f = torch.randn(3, n * n, 5)
+    with torch.no_grad():
+        yr, yi = reg(z), inv(f)
+        for g in range(u):
+            assert torch.allclose(reg(act_tokens(z, g, u, n, layout="polar")), Rep.regular(u, 8).act(g, yr),
+                                  atol=1e-5, rtol=1e-5), g
+            assert torch.allclose(inv(rotate_polar_tokens(f, n, u, g)), Rep("3xR1", u).act(g, yi),
+                                  atol=1e-5, rtol=1e-5), g
