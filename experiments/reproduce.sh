@@ -24,6 +24,7 @@
 #   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
 #   QUEUE=main-polar bash experiments/reproduce.sh # the main job on the polar patch layout (MAIN_BASELINE=1: + the baseline)
 #   QUEUE=main-square bash experiments/reproduce.sh # the main job (square grid) again, as table 7's same-code reference
+#   QUEUE=main-baseline bash experiments/reproduce.sh # the main job with --variant baseline, and its epsilon_eq (SEEDS=...)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
 #   python3 -m experiments.results_tables      # then: the tables, printed from docs/results/
 #
@@ -424,6 +425,9 @@ case "${QUEUE:-all}" in
   main) main_job ;;
   main-polar) main_polar ;;
   main-square) for s in ${SEEDS:-0 1}; do main_one square $s & done; wait ;;  # the main job, square grid, this machine and code
+  main-baseline) for s in ${SEEDS:-0 1}; do  # table 7's baseline rows (the reference of epsilon_eq's ratio)
+      { main_one baseline $s --variant baseline && result "$R/equivariance-main-baseline-s$s.json" equivariance \
+          --run runs/main-baseline-s$s --observations 32; } & done; wait ;;
   narrow-new) narrow_new ;;
   align) align_job ;;
   a) place_setup; queue_a ;;
@@ -459,7 +463,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, main-polar, main-square, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, main-polar, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
-case "${QUEUE:-all}" in tasks*|main|align|narrow-new) ;; *) place_analyses ;; esac
+case "${QUEUE:-all}" in tasks*|main*|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
