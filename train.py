@@ -71,8 +71,9 @@ class Config:
     pretrain_axis_weight: float = config_field(0.0, "weight of the named objects' long-axis objective in that "
                                                "pretraining (models.pretrain; 0 = positions only)")
     patch_layout: str = config_field("square", "patch layout of the in-project ViT: square (the paper's grid) or "
-                                     "polar (cyclic.polar: n rings x n sectors, every C_u with u | n exact; "
-                                     "an existing --backbone must have it)")
+                                     "polar (cyclic.polar: n rings x n sectors, every C_u with u | n exact) or "
+                                     "polar2 (n/2 rings x 2n sectors, u | 2n exact); an existing --backbone "
+                                     "must have it")
     cache_dir: str = config_field("cache", "frozen-backbone feature cache, keyed by weights + data")
     steps: int = config_field(2000, "training steps")
     batch_size: int = config_field(64, "global batch size (divided among DDP processes)")
@@ -236,7 +237,8 @@ def check_paths(cfg: Config) -> None:
             raise SystemExit(f"--backbone {cfg.backbone} has the {have} patch layout, this run asks for "
                              f"--patch-layout {cfg.patch_layout}: pass another --backbone path (pretrained there)")
     if cfg.patch_layout != "square" and cfg.encoder:
-        raise SystemExit("--patch-layout polar builds the in-project TinyViT; --encoder brings its own (square) one")
+        raise SystemExit(f"--patch-layout {cfg.patch_layout} builds the in-project TinyViT; --encoder brings its own "
+                         "(square) one")
     if cfg.encoder:
         check_encoder(cfg)
     if cfg.lerobot:

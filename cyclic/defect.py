@@ -81,6 +81,8 @@ def _positive_int(what: str):
 def _title(scheme: str | None) -> str:
     if scheme == "polar":
         return "the polar layout's sector shift (n rings x n sectors; delta in ring spacings)"
+    if scheme == "polar2":
+        return "the polar2 layout's sector shift (n/2 rings x 2n sectors; delta in ring spacings)"
     if scheme == "bilinear":
         return "bilinear token resampling (unit spacing; m = non-zero rows of D = T(h)T(g) - T(g+h))"
     return "nearest-neighbour token reassignment (unit spacing" + ("" if scheme is None else f", {scheme} ties") + ")"
@@ -117,18 +119,20 @@ def format_elements(rows: list[dict], grid: int, order: int, scheme: str) -> str
 
 
 def _polar(args, ap) -> int:
-    """``--layout polar``: :func:`cyclic.polar.polar_defect` per grid, as a table or JSON lines."""
-    from .polar import polar_defect
-    bad = [n for n in args.grid if n % args.order]
+    """``--layout polar`` / ``polar2``: :func:`cyclic.polar.polar_defect` per grid, as a table or
+    JSON lines."""
+    from .polar import POLAR_LAYOUTS, polar_defect
+    a = POLAR_LAYOUTS[args.layout]
+    bad = [n for n in args.grid if n % a or (a * n) % args.order]
     if bad:
-        ap.error(f"--layout polar: C_{args.order} does not act by a sector shift on {bad} sectors "
-                 f"(the order must divide n)")
-    rows = [polar_defect(n, args.order) for n in args.grid]
+        ap.error(f"--layout {args.layout}: C_{args.order} does not act by a sector shift on grid(s) {bad} "
+                 f"(n must be a multiple of {a} and the order must divide the {a}n sectors)")
+    rows = [polar_defect(n, args.order, args.layout) for n in args.grid]
     if args.json:
         for r in rows:
             print(json.dumps({k: r[k] for k in (*_KEYS, "layout", "max_rel_fro")}))
         return 0
-    print(format_table(rows, args.order, "polar"))
+    print(format_table(rows, args.order, args.layout))
     return 0
 
 
@@ -150,11 +154,11 @@ def main(argv=None) -> int:
                     help="also print the defect per group element g (for every grid)")
     ap.add_argument("--json", action="store_true", help="one JSON object per grid and line")
     ap.add_argument("--layout", choices=LAYOUTS, default="square",
-                    help="patch layout: square (the paper's grid, the schemes above) or polar (cyclic.polar: n "
-                         "rings x n sectors, an exact sector shift for u | n; --scheme does not apply); "
-                         "default square")
+                    help="patch layout: square (the paper's grid, the schemes above), polar (cyclic.polar: n "
+                         "rings x n sectors, an exact sector shift for u | n) or polar2 (n/2 rings x 2n "
+                         "sectors, exact for u | 2n); --scheme does not apply to the polar ones; default square")
     args = ap.parse_args(argv)
-    if args.layout == "polar":
+    if args.layout != "square":
         return _polar(args, ap)
     schemes = ("paper",) + tuple(s for s in SCHEMES if s != "paper") if args.scheme == "all" else (args.scheme,)
     per_element = args.per_element or args.scheme == "all"

@@ -28,6 +28,15 @@ tokens works unchanged):
   representation defect of the token action is zero on all of C_u, not only on the quarter
   turns.
 
+**Layout ``"polar2"``** (:data:`POLAR_LAYOUTS`): the same polar image cut into ``R = n/2``
+rings x ``S = 2n`` sectors (n and p even): token ``i = r S + s`` is the ``(2p) x (p/2)`` block of
+rows ``2 r p ..`` and columns ``s p / 2 ..`` (still ``p*p`` samples, so a ViT's patch embedding
+has the same width), centred at radius ``(r + 1/2)/R``, angle ``2 pi (s + 1/2)/S``; C_u acts
+exactly for every u dividing 2n, ``tau(g)(r S + s) = r S + (s + k S / u) mod S``.  Every
+function here takes ``layout=`` (default ``"polar"``).  The outer ring's tokens span half the
+arc of the n x n layout's (on n = 8 about 0.34 image half-widths, against 0.69 and a square
+patch's 0.25), the inner rings' tokens are thin wedges, where the table has little area.
+
 What stays approximate is the pixel grid of the camera: ``polar_image(rotate_image(x, g))``
 equals ``rotate_polar_image(polar_image(x), g)`` to float round-off when g is a quarter turn
 (the sample points are generated quarter by quarter with exact 90-degree rotations, and
@@ -51,6 +60,10 @@ torch.Size([1, 3, 32, 32])
 >>> from cyclic.image import rotate_image
 >>> bool((polar_image(rotate_image(x, 1, 4), 4, 8) - rotate_polar_image(P, 4, 4, 1)).abs().max() < 1e-5)
 True
+>>> polar_shape(8, "polar2"), polar_patch(8, "polar2")
+((4, 16), (16, 4))
+>>> polar_permutation(2, 4, "polar2")[1]   # 1 ring x 4 sectors: a quarter turn shifts by one
+tensor([1, 2, 3, 0])
 """
 from __future__ import annotations
 
@@ -62,12 +75,17 @@ import torch.nn.functional as F
 
 from .group import check_element, check_order
 
-__all__ = ["LAYOUTS", "check_layout", "check_polar", "polar_centers", "polar_permutation", "rotate_polar_tokens",
+__all__ = ["LAYOUTS", "POLAR_LAYOUTS", "check_layout", "is_polar", "polar_shape", "polar_patch", "check_polar",
+           "polar_centers", "polar_permutation", "rotate_polar_tokens",
            "align_all_polar_tokens", "polar_sample_points", "polar_image", "rotate_polar_image",
            "token_centers", "polar_defect"]
 
-#: the patch layouts: the square grid of :mod:`cyclic.grid` and this module's polar one
-LAYOUTS = ("square", "polar")
+#: the polar layouts and their sector factor ``a``: ``n / a`` rings x ``a n`` sectors (``N = n*n``
+#: tokens either way).  ``"polar2"`` halves the rings and doubles the sectors, so that an
+#: outer-ring token spans half the arc (about 0.34 image half-widths on n = 8 instead of 0.69)
+POLAR_LAYOUTS = {"polar": 1, "polar2": 2}
+#: the patch layouts: the square grid of :mod:`cyclic.grid` and this module's polar ones
+LAYOUTS = ("square",) + tuple(POLAR_LAYOUTS)
 
 
 def check_layout(layout) -> str:
@@ -77,32 +95,66 @@ def check_layout(layout) -> str:
     return layout
 
 
-def check_polar(n, u=None) -> int:
-    """Validate the ring/sector count ``n`` (int >= 1) and, given ``u``, that C_u acts on the
-    n sectors by an exact shift (u divides n); returns n."""
+def is_polar(layout) -> bool:
+    """Whether ``layout`` (one of :data:`LAYOUTS`) is a polar one."""
+    return check_layout(layout) in POLAR_LAYOUTS
+
+
+def _factor(layout) -> int:
+    if check_layout(layout) not in POLAR_LAYOUTS:
+        raise ValueError(f"not a polar layout: {layout!r} (polar layouts: {tuple(POLAR_LAYOUTS)})")
+    return POLAR_LAYOUTS[layout]
+
+
+def check_polar(n, u=None, layout: str = "polar") -> int:
+    """Validate ``n`` (int >= 1; ``N = n*n`` tokens; a multiple of the layout's sector factor
+    ``a``) and, given ``u``, that C_u acts on the ``a n`` sectors by an exact shift (u divides
+    ``a n``); returns n."""
+    a = _factor(layout)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"polar layout: n (rings = sectors) must be an int >= 1, got {n!r}")
+        raise ValueError(f"polar layout: n (N = n*n tokens) must be an int >= 1, got {n!r}")
+    if n % a:
+        raise ValueError(f"layout {layout!r} has n/{a} rings: n = {n} is not a multiple of {a}")
     if u is not None:
         u = check_order(u)
-        if n % u:
-            raise ValueError(f"polar layout with {n} sectors: C_{u} does not act by a sector shift ({u} does not "
-                             f"divide {n}); use a group order that divides {n}, or n a multiple of {u}")
+        if (a * n) % u:
+            raise ValueError(f"polar layout with {a * n} sectors: C_{u} does not act by a sector shift ({u} does "
+                             f"not divide {a * n}); use a group order that divides {a * n}, or a larger n")
     return n
 
 
+def polar_shape(n, layout: str = "polar") -> tuple[int, int]:
+    """``(rings, sectors)`` of a polar layout with ``N = n*n`` tokens: ``(n/a, a n)``."""
+    a = _factor(layout)
+    n = check_polar(n, layout=layout)
+    return n // a, n * a
+
+
+def polar_patch(p, layout: str = "polar") -> tuple[int, int]:
+    """``(rows, columns)`` of one token's block of the polar image for ``p`` samples per token
+    side on the square grid (``p*p`` samples per token on every layout): ``(a p, p / a)``."""
+    a = _factor(layout)
+    if isinstance(p, bool) or not isinstance(p, int) or p < 1 or p % a:
+        raise ValueError(f"layout {layout!r}: p (samples per token side) must be a positive multiple of {a}, "
+                         f"got {p!r}")
+    return a * p, p // a
+
+
 @functools.lru_cache(maxsize=None)
-def _centers(n: int) -> torch.Tensor:
-    r = (torch.arange(n, dtype=torch.float64) + 0.5) / n
-    phi = 2 * math.pi * (torch.arange(n, dtype=torch.float64) + 0.5) / n
+def _centers(n: int, a: int = 1) -> torch.Tensor:
+    R, S = n // a, n * a
+    r = (torch.arange(R, dtype=torch.float64) + 0.5) / R
+    phi = 2 * math.pi * (torch.arange(S, dtype=torch.float64) + 0.5) / S
     x = r[:, None] * torch.cos(phi)[None, :]
     y = r[:, None] * torch.sin(phi)[None, :]
-    return torch.stack([x, y], -1).reshape(n * n, 2)
+    return torch.stack([x, y], -1).reshape(R * S, 2)
 
 
-def polar_centers(n) -> torch.Tensor:
+def polar_centers(n, layout: str = "polar") -> torch.Tensor:
     """``(N, 2)`` float64 token centres ``(x, y)`` (x right, y up, image half-width 1) of the
-    n x n polar layout: token ``r n + s`` at radius ``(r + 1/2)/n``, angle ``2 pi (s + 1/2)/n``."""
-    return _centers(check_polar(n)).clone()
+    polar layout with R rings and S sectors (:func:`polar_shape`): token ``r S + s`` at radius
+    ``(r + 1/2)/R``, angle ``2 pi (s + 1/2)/S``."""
+    return _centers(check_polar(n, layout=layout), _factor(layout)).clone()
 
 
 def token_centers(n, layout: str = "square", dtype=torch.float32) -> torch.Tensor:
@@ -110,61 +162,66 @@ def token_centers(n, layout: str = "square", dtype=torch.float32) -> torch.Tenso
     layout: ``cyclic.patch_centers(n) / (n/2)`` for the square grid, :func:`polar_centers`
     for the polar one.  The one place the keypoint readouts and the pretraining heads get
     token positions from."""
-    if check_layout(layout) == "polar":
-        return polar_centers(n).to(dtype)
+    if is_polar(layout):
+        return polar_centers(n, layout).to(dtype)
     from .grid import patch_centers
     return (patch_centers(n) / (n / 2.0)).to(dtype)
 
 
 @functools.lru_cache(maxsize=None)
-def _permutation(n: int, u: int) -> torch.Tensor:
-    shift = n // u
+def _permutation(n: int, u: int, a: int = 1) -> torch.Tensor:
+    R, S = n // a, n * a
+    shift = S // u
     k = torch.arange(u)[:, None, None]
-    r = torch.arange(n)[None, :, None]
-    s = torch.arange(n)[None, None, :]
-    return (r * n + (s + k * shift) % n).reshape(u, n * n)
+    r = torch.arange(R)[None, :, None]
+    s = torch.arange(S)[None, None, :]
+    return (r * S + (s + k * shift) % S).reshape(u, R * S)
 
 
-def polar_permutation(n, u) -> torch.Tensor:
+def polar_permutation(n, u, layout: str = "polar") -> torch.Tensor:
     """``(u, N)`` int64: ``tau(g)(i)``, the token whose centre is ``R_g`` times token i's centre
-    (the sector index + g n/u, the ring kept).  A homomorphism on all of C_u:
+    (the sector index + g S/u, the ring kept).  A homomorphism on all of C_u:
     ``tau(g)[tau(h)] == tau(g + h)`` exactly."""
     u = check_order(u)
-    return _permutation(check_polar(n, u), u).clone()
+    return _permutation(check_polar(n, u, layout), u, _factor(layout)).clone()
 
 
-def _check_tokens(x, n: int, dim: int) -> int:
+def _check_tokens(x, n: int, dim: int, layout: str) -> int:
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"tokens must be a torch.Tensor, got {type(x).__name__}")
-    d = dim % x.dim() if x.dim() else 0
-    if x.dim() < 1 or x.shape[d] != n * n:
-        raise ValueError(f"expected {n * n} tokens (polar {n} x {n}) on axis {dim}, got shape {tuple(x.shape)}")
+    if x.dim() < 1 or not -x.dim() <= dim < x.dim():
+        raise ValueError(f"token axis {dim} out of range for shape {tuple(x.shape)}")
+    d = dim % x.dim()
+    if x.shape[d] != n * n:
+        R, S = polar_shape(n, layout)
+        raise ValueError(f"expected {n * n} tokens ({layout} {R} rings x {S} sectors) on axis {dim}, "
+                         f"got shape {tuple(x.shape)}")
     return d
 
 
-def rotate_polar_tokens(x: torch.Tensor, n, u, g, dim: int = -2) -> torch.Tensor:
+def rotate_polar_tokens(x: torch.Tensor, n, u, g, dim: int = -2, layout: str = "polar") -> torch.Tensor:
     """Act with g on polar tokens ``(..., N, D)`` (token axis ``dim``): token i moves to
     ``tau(g)(i)``, i.e. ``y[tau(g)(i)] = x[i]``, ``y = x[tau(-g)]`` -- the tokens of the rotated
     image when the patch encoder commutes with the roll (e.g. per-token features)."""
     u = check_order(u)
-    n = check_polar(n, u)
+    n = check_polar(n, u, layout)
     g = check_element(g, u)
-    d = _check_tokens(x, n, dim)
-    return x.index_select(d, _permutation(n, u)[(-g) % u].to(x.device))
+    d = _check_tokens(x, n, dim, layout)
+    return x.index_select(d, _permutation(n, u, _factor(layout))[(-g) % u].to(x.device))
 
 
-def align_all_polar_tokens(x: torch.Tensor, n, u) -> torch.Tensor:
-    """The inner gather of Eq. fa_equi on the polar layout: ``x`` ``(..., u, N, D)`` with
+def align_all_polar_tokens(x: torch.Tensor, n, u, layout: str = "polar") -> torch.Tensor:
+    """The inner gather of Eq. fa_equi on a polar layout: ``x`` ``(..., u, N, D)`` with
     ``x[..., h, :, :]`` the tokens of the image rotated by h -> ``out[..., h, i] = x[..., h,
     tau(h)(i)]`` (the token of the rotated image that sits where token i's patch went).  Exact
     for every h: :func:`cyclic.grid.align_all_tokens` with the polar permutation."""
     u = check_order(u)
-    n = check_polar(n, u)
+    n = check_polar(n, u, layout)
     if not isinstance(x, torch.Tensor) or x.dim() < 3 or x.shape[-3] != u:
         raise ValueError(f"expected tokens (..., u={u}, N, D), got {tuple(getattr(x, 'shape', ()))}")
-    _check_tokens(x, n, -2)
+    _check_tokens(x, n, -2, layout)
     lead, N, D = x.shape[:-3], n * n, x.shape[-1]
-    idx = _permutation(n, u).to(x.device)
+    idx = _permutation(n, u, _factor(layout)).to(x.device)
     return torch.gather(x, -2, idx[:, :, None].expand(*lead, u, N, D))
 
 
@@ -225,36 +282,42 @@ def polar_image(x: torch.Tensor, n, p) -> torch.Tensor:
     return out.reshape(*lead, x.shape[-3], m, m)
 
 
-def rotate_polar_image(P: torch.Tensor, n, u, g) -> torch.Tensor:
+def rotate_polar_image(P: torch.Tensor, n, u, g, layout: str = "polar") -> torch.Tensor:
     """``g . P`` for polar images ``(..., C, n p, n p)``: the columns rolled by ``g n p / u``
-    (exact, any dtype): ``polar_image(rotate(x, g)) = rotate_polar_image(polar_image(x), g)``."""
+    (exact, any dtype): ``polar_image(rotate(x, g)) = rotate_polar_image(polar_image(x), g)``.
+    On every polar layout (the image is the same; only its cut into tokens differs) the roll is
+    a whole number ``g S / u`` of sectors when u divides the S sectors (checked)."""
     u = check_order(u)
-    n = check_polar(n, u)
+    n = check_polar(n, u, layout)
     g = check_element(g, u)
-    if not isinstance(P, torch.Tensor) or P.dim() < 2 or P.shape[-1] != P.shape[-2] or P.shape[-1] % n:
-        raise ValueError(f"expected polar images (..., C, n p, n p) with n = {n}, got {tuple(getattr(P, 'shape', ()))}")
+    S = polar_shape(n, layout)[1]
+    if not isinstance(P, torch.Tensor) or P.dim() < 2 or P.shape[-1] != P.shape[-2] or P.shape[-1] % S:
+        raise ValueError(f"expected polar images (..., C, n p, n p) with n = {n} and a multiple of {S} columns "
+                         f"({layout}), got {tuple(getattr(P, 'shape', ()))}")
     return torch.roll(P, shifts=g * (P.shape[-1] // u), dims=-1)
 
 
-def polar_defect(n, u) -> dict:
+def polar_defect(n, u, layout: str = "polar") -> dict:
     """The representation defect of the polar token action, computed (not assumed) the way
     :func:`cyclic.grid.representation_defect` computes the square grid's: ``delta_max`` = max over
-    g, i of ``|p_tau(g)(i) - R_g p_i|`` in units of the ring spacing 1/n (float64: round-off),
+    g, i of ``|p_tau(g)(i) - R_g p_i|`` in units of the ring spacing 1/R (float64: round-off),
     ``m(g, h) = #{i : tau(g) tau(h) i != tau(g + h) i}``, ``||D||_F = sqrt(2 max m)`` of the
     permutation matrices' difference, ``nonzero_pairs`` = pairs (g, h) with m > 0.  The keys of
-    :meth:`cyclic.grid.DefectReport.as_dict` (+ ``layout``); ``ValueError`` unless u | n."""
+    :meth:`cyclic.grid.DefectReport.as_dict` (+ ``layout``); ``ValueError`` unless u divides the
+    layout's S sectors."""
     u = check_order(u)
-    n = check_polar(n, u)
-    tau, c = _permutation(n, u), _centers(n)
+    n = check_polar(n, u, layout)
+    a = _factor(layout)
+    tau, c = _permutation(n, u, a), _centers(n, a)
     delta = 0.0
     for g in range(u):
         th = 2 * math.pi * g / u
         R = torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]], dtype=torch.float64)
-        delta = max(delta, float((c[tau[g]] - c @ R.T).norm(dim=1).max()) * n)
+        delta = max(delta, float((c[tau[g]] - c @ R.T).norm(dim=1).max()) * (n // a))
     m = [[int((tau[g][tau[h]] != tau[(g + h) % u]).sum()) for h in range(u)] for g in range(u)]
     mx = max(max(r) for r in m)
     N = n * n
     return {"grid": n, "order": u, "tokens": N, "delta_max": round(delta, 4), "max_mismatch": mx,
             "mismatch_fraction": round(mx / N, 6), "defect_fro": round(math.sqrt(2 * mx), 4),
             "nonzero_pairs": f"{sum(v > 0 for r in m for v in r)}/{u * u}", "max_rel_fro": round(math.sqrt(2 * mx / N), 4),
-            "layout": "polar"}
+            "layout": layout}

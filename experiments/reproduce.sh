@@ -23,6 +23,7 @@
 #   QUEUE=tasks-axis-backbone-ema bash experiments/reproduce.sh # that recipe + --ema 0.999
 #   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
 #   QUEUE=main-polar bash experiments/reproduce.sh # the main job on the polar patch layout (MAIN_BASELINE=1: + the baseline)
+#   QUEUE=main-polar2 bash experiments/reproduce.sh # the same on the polar2 layout (n/2 rings x 2n sectors)
 #   QUEUE=main-square bash experiments/reproduce.sh # the main job (square grid) again, as table 7's same-code reference
 #   QUEUE=main-baseline bash experiments/reproduce.sh # the main job with --variant baseline, and its epsilon_eq (SEEDS=...)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
@@ -365,17 +366,19 @@ main_job() {
 # the main job on the polar patch layout (issue 21 item 3: every C_8 element an exact token
 # permutation), both seeds, its own backbone (pretrained by the seed-0 run; seed 1 waits for it),
 # then epsilon_eq; MAIN_BASELINE=1 adds the main job's configuration with the baseline variant
-# (the reference of the epsilon_eq ratio)
-POLAR_BACKBONE=checkpoints/backbone-scenes-polar.safetensors
-main_polar() {
-  main_one polar 0 --patch-layout polar --backbone $POLAR_BACKBONE & local first=$!
-  { while [ ! -f $POLAR_BACKBONE ] && kill -0 $first 2>/dev/null; do sleep 20; done
-    [ -f $POLAR_BACKBONE ] && main_one polar 1 --patch-layout polar --backbone $POLAR_BACKBONE; } &
+# (the reference of the epsilon_eq ratio).  main_polar polar2: the same on the polar2 layout
+# (n/2 rings x 2n sectors), runs main-polar2-sS, backbone checkpoints/backbone-scenes-polar2.safetensors
+main_polar() {  # main_polar [LAYOUT]
+  local lay=${1:-polar}
+  local bb=checkpoints/backbone-scenes-$lay.safetensors
+  main_one $lay 0 --patch-layout $lay --backbone $bb & local first=$!
+  { while [ ! -f $bb ] && kill -0 $first 2>/dev/null; do sleep 20; done
+    [ -f $bb ] && main_one $lay 1 --patch-layout $lay --backbone $bb; } &
   wait
   local s
   for s in 0 1; do
-    [ -f runs/main-polar-s$s/policy/manifest.json ] && result "$R/equivariance-main-polar-s$s.json" equivariance \
-      --run runs/main-polar-s$s --observations 32
+    [ -f runs/main-$lay-s$s/policy/manifest.json ] && result "$R/equivariance-main-$lay-s$s.json" equivariance \
+      --run runs/main-$lay-s$s --observations 32
   done
   if [ "${MAIN_BASELINE:-0}" = 1 ]; then
     main_one baseline 0 --variant baseline & main_one baseline 1 --variant baseline & wait
@@ -424,6 +427,7 @@ align_job() {
 case "${QUEUE:-all}" in
   main) main_job ;;
   main-polar) main_polar ;;
+  main-polar2) main_polar polar2 ;;
   main-square) for s in ${SEEDS:-0 1}; do main_one square $s & done; wait ;;  # the main job, square grid, this machine and code
   main-baseline) for s in ${SEEDS:-0 1}; do  # table 7's baseline rows (the reference of epsilon_eq's ratio)
       { main_one baseline $s --variant baseline && result "$R/equivariance-main-baseline-s$s.json" equivariance \
@@ -463,7 +467,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, main-polar, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, main-polar, main-polar2, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main*|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -526,11 +526,14 @@ def _table_polar(d: Path) -> None:
     rows = [(k, s, r) for k, s, j in rows if j for r in j["results"].values()]
     if not rows:
         return
-    base = next((r["mean"] for k, s, r in rows if k == "baseline" and s == 0), None)
-    print("\nepsilon_eq, C_8, 32 observations (x baseline: the seed-0 baseline's mean over this run's):\n")
+    bases = [r["mean"] for k, s, r in rows if k == "baseline"]
+    base = sum(bases) / len(bases) if bases else None
+    print(f"\nepsilon_eq, C_8, 32 observations (x baseline: the baseline's epsilon_eq, averaged over its "
+          f"{len(bases)} seed{'s' if len(bases) != 1 else ''}, over this run's):\n")
     print("| method | seed | epsilon_eq mean +- std | per angle (0, 45, ..., 315 deg) | x baseline |\n|---|---|---|---|---|")
     for k, s, r in rows:
-        ratio = "1" if k == "baseline" else (f"{base / r['mean']:.1f}x smaller" if base and r["mean"] > 0 else "-")
+        ratio = (f"{base / r['mean']:.2f}" if k == "baseline" else
+                 (f"{base / r['mean']:.1f}x smaller" if base and r["mean"] > 0 else "-"))
         print(f"| {dict(POLAR_RUNS)[k]} | {s} | {r['mean']:.3f} +- {r['std']:.3f} | "
               + ", ".join(f"{x:.3f}" for x in r["per_angle"]) + f" | {ratio} |")
 

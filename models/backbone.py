@@ -90,6 +90,9 @@ class TinyViT(nn.Module):
     H), token ``i = ring * n + sector``, so every C_u with u | n acts on the tokens of the rolled
     polar image by an exact permutation; :meth:`encode` runs the ViT on polar images directly
     (frame averaging rolls one polar image, :func:`models.perceptor.frame_average`).
+    ``layout="polar2"``: n/2 rings x 2n sectors, ``(2 patch) x (patch / 2)`` blocks (exact for
+    u | 2n).  ``.token_grid`` is the ``(rows, cols)`` of the token sequence: ``(n, n)``, or
+    ``(n/2, 2n)`` for ``"polar2"``.
 
     >>> vit = TinyViT(image_size=32, patch=4, dim=16, depth=1, heads=2)
     >>> vit(torch.rand(2, 3, 32, 32)).shape, vit.grid
@@ -99,14 +102,20 @@ class TinyViT(nn.Module):
     def __init__(self, image_size: int = 64, patch: int = 8, dim: int = 64, depth: int = 4, heads: int = 4,
                  layout: str = "square"):
         super().__init__()
-        from cyclic import check_layout
+        from cyclic import check_layout, check_polar, is_polar, polar_patch, polar_shape
         if image_size % patch:
             raise ValueError(f"image_size={image_size} is not a multiple of patch={patch}")
         self.image_size, self.patch, self.dim, self.depth, self.heads = image_size, patch, dim, depth, heads
         self.layout = check_layout(layout)
         self.grid = image_size // patch
         N = self.grid ** 2
-        self.embed = nn.Conv2d(3, dim, patch, stride=patch)
+        # the (rows, cols) of the token sequence (row-major) and one token's block of pixels
+        if is_polar(layout):
+            check_polar(self.grid, layout=layout)
+            self.token_grid, kernel = polar_shape(self.grid, layout), polar_patch(patch, layout)
+        else:
+            self.token_grid, kernel = (self.grid, self.grid), (patch, patch)
+        self.embed = nn.Conv2d(3, dim, kernel, stride=kernel)
         self.pos = nn.Parameter(torch.randn(1, N, dim) * 0.02)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.blocks = nn.ModuleList([Block(dim, heads) for _ in range(depth)])
@@ -122,7 +131,7 @@ class TinyViT(nn.Module):
         """What the patch embedding cuts into patches: the images ``x`` ``(B, 3, H, W)`` themselves
         (square layout) or their polar images (polar layout); ``(B, 3, H, W)`` either way."""
         self._check(x)
-        if self.layout == "polar":
+        if self.layout != "square":
             from cyclic import polar_image
             return polar_image(x, self.grid, self.patch)
         return x
@@ -235,7 +244,7 @@ class Backbone(nn.Module):
         dim: fusion width (default: ``vit.dim``; a linear map is added when they differ).
         fusion_depth, heads, max_len: of the :class:`FusionTransformer` / :class:`Tokenizer`.
         wrist_grid: side of the pooled wrist-token grid (default 4 -> 16 tokens).
-        layout: patch layout of the default TinyViT (``"square"`` or ``"polar"``, :class:`TinyViT`);
+        layout: patch layout of the default TinyViT (one of ``cyclic.LAYOUTS``, :class:`TinyViT`);
             ``.layout`` is the encoder's.
 
     Methods (shapes): ``vit(images (B,3,H,W)) -> (B, N, Dv)``; ``wrist_tokens(images) -> (B,
@@ -260,6 +269,8 @@ class Backbone(nn.Module):
         self.grid, self.image_size, self.vit_dim = int(vit.grid), int(vit.image_size), int(vit.dim)
         #: the patch layout of the encoder's tokens (cyclic.LAYOUTS; encoders without one are square)
         self.layout = getattr(vit, "layout", "square")
+        #: (rows, cols) of the encoder's row-major token sequence (TinyViT.token_grid; else n x n)
+        self.token_grid = tuple(int(v) for v in getattr(vit, "token_grid", (self.grid, self.grid)))
         self.wrist_grid = int(wrist_grid)
         self.tokenizer = Tokenizer(max_len)
         self.in_proj = nn.Identity() if self.dim == self.vit_dim else nn.Linear(self.vit_dim, self.dim)
@@ -281,11 +292,14 @@ class Backbone(nn.Module):
 
     def wrist_tokens(self, wrist: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` in [0, 1] -> ``(B, wrist_grid**2, Dv)`` pooled ViT tokens."""
-        t = self.vit(wrist)
+        return self.pool_wrist(self.vit(wrist))
+
+    def pool_wrist(self, t: torch.Tensor) -> torch.Tensor:
+        """Wrist ViT tokens ``(B, N, Dv)`` -> ``(B, wrist_grid**2, Dv)``: average pooling over the
+        token grid (``.token_grid`` rows x cols, row-major)."""
         B, N, D = t.shape
-        t = t.transpose(1, 2).reshape(B, D, self.grid, self.grid)
-        t = F.adaptive_avg_pool2d(t, self.wrist_grid)
-        return t.flatten(2).transpose(1, 2)
+        t = t.transpose(1, 2).reshape(B, D, *self.token_grid)
+        return F.adaptive_avg_pool2d(t, self.wrist_grid).flatten(2).transpose(1, 2)
 
     def fuse(self, vision, wrist, lang_ids, lang_mask) -> torch.Tensor:
         """Fused tokens ``(B, Nv + Nw + L, dim)``; ``vision`` already in fusion width ``dim``,

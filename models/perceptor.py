@@ -58,12 +58,13 @@ def act_tokens(z: torch.Tensor, g: int, u: int, n: int, scheme: str = "consisten
     """``A(g) z = [tau~(g) (x) rho_reg(g)] z`` for regular tokens ``(..., N, C*u)``; ``scheme``:
     the scheme of tau~ (:data:`cyclic.grid.SCHEMES`; all agree on the quarter turns; with
     ``"bilinear"`` the token part is the resampling ``T(-g)`` of :func:`cyclic.token_resampling`);
-    ``layout="polar"``: tau is the exact sector shift (:func:`cyclic.rotate_polar_tokens`, no scheme)."""
+    a polar ``layout`` (``"polar"``, ``"polar2"``): tau is the exact sector shift
+    (:func:`cyclic.rotate_polar_tokens`, no scheme)."""
     from cyclic import rotate_polar_tokens, rotate_tokens
     C = z.shape[-1] // u
     z = Rep.regular(u, C).act(g, z)
-    if layout == "polar":
-        return rotate_polar_tokens(z, n, u, g)
+    if layout != "square":
+        return rotate_polar_tokens(z, n, u, g, layout=layout)
     return rotate_tokens(z, n, u, g, scheme=scheme)
 
 
@@ -104,14 +105,14 @@ def frame_average(vit, top: torch.Tensor, u: int, mask: bool = True, subset=None
         with ``scheme="consistent"`` also exactly (to round-off) for g in the quarter-turn subgroup.
         ``z_inv`` ``(B, N, D)`` = mean_h f(h.x) (token-wise, unaligned, Eq. fa_inv): exactly invariant.
     All |S| rotated copies go through the ViT in ONE batched call of B*|S| images.  A polar patch
-    encoder (``vit.layout == "polar"``, issue 21) rolls one polar image instead, exactly
+    encoder (``vit.layout`` polar, issue 21) rolls one polar image instead, exactly
     equivariant on all of C_u (``mask`` and ``scheme`` do not apply; :func:`_polar_frame_average`).
     """
     if top.ndim != 4:
         raise ValueError(f"frame_average expects top images (B, 3, H, W), got {tuple(top.shape)}")
     n = int(vit.grid)
     B = top.shape[0]
-    if getattr(vit, "layout", "square") == "polar":
+    if getattr(vit, "layout", "square") != "square":
         return _polar_frame_average(vit, top, u, n, subset, generator)
     elems = _elements(u, subset, generator)
     if len(elems) == u:
@@ -157,23 +158,25 @@ def _lift(al: torch.Tensor, f: torch.Tensor, elems: list[int], u: int):
 
 
 def _polar_frame_average(vit, top: torch.Tensor, u: int, n: int, subset, generator):
-    """:func:`frame_average` for a polar patch encoder (``vit.layout == "polar"``, e.g.
-    ``TinyViT(layout="polar")``): the image is resampled ONCE to its polar image P
+    """:func:`frame_average` for a polar patch encoder (``vit.layout`` ``"polar"`` or ``"polar2"``,
+    e.g. ``TinyViT(layout="polar")``): the image is resampled ONCE to its polar image P
     (``vit.patch_pixels``), the rotated copies are the exact column rolls
     ``cyclic.rotate_polar_image(P, h)`` (no interpolation, no mask: P covers the inscribed disk
     only) and copy h is aligned by the exact sector shift ``cyclic.align_all_polar_tokens``.  The
     same Eqs. fa_equi / fa_inv; ``z_eq(roll_g P) = A(g) z_eq(P)`` holds exactly for EVERY g in
-    C_u (u must divide n), with ``A(g) = tau(g) (x) rho_reg(g)`` and tau the polar permutation."""
+    C_u (u must divide the layout's sectors), with ``A(g) = tau(g) (x) rho_reg(g)`` and tau the
+    polar permutation."""
     from cyclic import check_polar, polar_permutation, rotate_polar_image
-    check_polar(n, u)
+    lay = vit.layout
+    check_polar(n, u, lay)
     elems = _elements(u, subset, generator)
     P = vit.patch_pixels(top)  # (B, 3, H, W) polar
-    xs = torch.stack([rotate_polar_image(P, n, u, h) for h in elems], 1)
+    xs = torch.stack([rotate_polar_image(P, n, u, h, lay) for h in elems], 1)
     f = vit.encode(xs.flatten(0, 1))  # ONE batched call: (B*|S|, N, D)
     if f.shape[-2] != n * n:
-        raise ValueError(f"patch encoder returned {f.shape[-2]} tokens, expected polar {n}x{n} = {n * n}")
+        raise ValueError(f"patch encoder returned {f.shape[-2]} tokens, expected {lay} {n * n}")
     f = f.unflatten(0, (top.shape[0], len(elems)))
-    tau = polar_permutation(n, u).to(f.device)[elems]  # (|S|, N)
+    tau = polar_permutation(n, u, lay).to(f.device)[elems]  # (|S|, N)
     al = torch.gather(f, 2, tau[None, :, :, None].expand_as(f))
     return _lift(al, f, elems, u)
 

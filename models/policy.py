@@ -470,9 +470,9 @@ class Policy(nn.Module):
         D, Dc = backbone.vit_dim, backbone.dim
         common = dict(depth=c.depth, heads=c.heads, horizon=c.horizon, cond_dim=c.cond_dim)
         K, n, lay = int(c.keypoints), backbone.grid, backbone.layout
-        if lay == "polar":  # every group element must be a sector shift of the polar tokens
+        if lay != "square":  # every group element must be a sector shift of the polar tokens
             from cyclic import check_polar
-            check_polar(n, self.u)
+            check_polar(n, self.u, lay)
         # spatial keypoints of the visual context tokens: 2K regular fields (EquiVLA, exact
         # equivariant readout) or K rho_1 vectors (the other variants; equivariant only as far
         # as their tokens are)

@@ -48,7 +48,6 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from cyclic import rotate_all, token_centers
@@ -88,9 +87,18 @@ class PretrainHeads(nn.Module):
         return (self.affine(xy) if affine else xy), logits
 
 
-def _patchify(x, p):  # (B, 3, H, W) -> (B, N, 3*p*p), row-major tokens
+def _patchify(x, p):  # (B, 3, H, W) -> (B, N, 3*ph*pw), row-major tokens of ph x pw blocks (p = (ph, pw))
     B, C, H, W = x.shape
-    return x.reshape(B, C, H // p, p, W // p, p).permute(0, 2, 4, 1, 3, 5).reshape(B, (H // p) * (W // p), C * p * p)
+    ph, pw = p
+    return x.reshape(B, C, H // ph, ph, W // pw, pw).permute(0, 2, 4, 1, 3, 5).reshape(B, (H // ph) * (W // pw),
+                                                                                       C * ph * pw)
+
+
+def _patch_shape(bb, p: int) -> tuple[int, int]:
+    """(rows, cols) of one token's block of the pixels the encoder cuts (p x p; polar layouts:
+    :func:`cyclic.polar_patch`)."""
+    from cyclic import is_polar, polar_patch
+    return polar_patch(p, bb.layout) if is_polar(bb.layout) else (p, p)
 
 
 def _frame_instructions(frames: dict, n: int) -> list:
@@ -127,7 +135,7 @@ def grounding_error(bb: Backbone, heads: PretrainHeads, frames: dict, scale: flo
         B = x.shape[0]
         x = rotate_all(x, 1, mask=True)[:, 0]  # the inscribed-disk mask the training frames have
         tok = bb.vit(torch.cat([x, w]))
-        wt = F.adaptive_avg_pool2d(tok[B:].transpose(1, 2).reshape(B, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
+        wt = bb.pool_wrist(tok[B:])
         ids, lm = bb.encode_text(instr[i:i + B])
         fused = bb.fuse(bb.in_proj(tok[:B]), wt, ids, lm)
         pred, logits = heads.grounding(fused[:, :n * n], affine=affine)
@@ -292,7 +300,7 @@ def _forward(bb: Backbone, heads: PretrainHeads, x, w, instr: list, r: int, pm, 
         else:
             tok, rec = bb.vit(torch.cat([x, w])), None
         clean_top, clean_w = tok[2 * r:2 * r + batch], tok[2 * r + batch:]
-        wt = F.adaptive_avg_pool2d(clean_w.transpose(1, 2).reshape(batch, -1, n, n), bb.wrist_grid).flatten(2).transpose(1, 2)
+        wt = bb.pool_wrist(clean_w)
         ids, lm = bb.encode_text(instr)
         fused = bb.fuse(bb.in_proj(clean_top), wt, ids, lm)
         pred, logits = heads.grounding(fused[:, :n * n], affine=affine)
@@ -356,7 +364,7 @@ def _batch_losses(bb: Backbone, heads: PretrainHeads, data: _Frames, batch: int,
     if r:  # the pixels the encoder cut into patches (a polar encoder's: the polar images)
         seen = getattr(bb.vit, "patch_pixels", None)
         imgs = torch.cat([x[:r], w[:r]])
-        target = _patchify(seen(imgs) if seen is not None else imgs, p)
+        target = _patchify(seen(imgs) if seen is not None else imgs, _patch_shape(bb, p))
         rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
     else:
         rec_loss = x.new_zeros(())

@@ -8,13 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from cyclic import (align_all_polar_tokens, polar_centers, polar_image, polar_permutation, polar_sample_points,
-                    rotate_image, rotate_polar_image, rotate_polar_tokens, token_centers)
+from cyclic import (align_all_polar_tokens, polar_centers, polar_image, polar_patch, polar_permutation,
+                    polar_sample_points, polar_shape, rotate_image, rotate_polar_image, rotate_polar_tokens,
+                    token_centers)
 from models.backbone import Backbone, TinyViT
 from models.perceptor import act_tokens, frame_average
 
-# (n, u) pairs: odd and even ring counts, every divisor order, including u = 1 and u = n
-CASES = [(n, u) for n in (3, 4, 6, 8, 9) for u in range(1, n + 1) if n % u == 0]
+# (n, u, layout): odd and even ring counts, every divisor order, including u = 1 and u = n; the
+# polar2 layout (n/2 rings x 2n sectors) with every divisor of its 2n sectors
+CASES = ([(n, u, "polar") for n in (3, 4, 6, 8, 9) for u in range(1, n + 1) if n % u == 0]
+         + [(n, u, "polar2") for n in (2, 6, 8) for u in range(1, 2 * n + 1) if (2 * n) % u == 0])
 
 
 def _rot(theta):
@@ -22,9 +25,9 @@ def _rot(theta):
     return torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
 
 
-@pytest.mark.parametrize("n,u", CASES)
-def test_permutation_is_an_exact_rotation_of_the_centres_and_a_homomorphism(n, u):
-    tau, c = polar_permutation(n, u), polar_centers(n)
+@pytest.mark.parametrize("n,u,layout", CASES)
+def test_permutation_is_an_exact_rotation_of_the_centres_and_a_homomorphism(n, u, layout):
+    tau, c = polar_permutation(n, u, layout), polar_centers(n, layout)
     assert tau.shape == (u, n * n) and torch.equal(tau[0], torch.arange(n * n))
     for g in range(u):
         assert torch.equal(tau[g].sort().values, torch.arange(n * n))               # a permutation
@@ -33,18 +36,20 @@ def test_permutation_is_an_exact_rotation_of_the_centres_and_a_homomorphism(n, u
             assert torch.equal(tau[g][tau[h]], tau[(g + h) % u])                   # tau(g) o tau(h) = tau(g + h)
 
 
-@pytest.mark.parametrize("n,u", [(6, 3), (8, 8), (9, 9), (4, 2)])
-def test_token_action_and_alignment(n, u):
+@pytest.mark.parametrize("n,u,layout", [(6, 3, "polar"), (8, 8, "polar"), (9, 9, "polar"), (4, 2, "polar"),
+                                         (6, 4, "polar2"), (8, 16, "polar2"), (6, 3, "polar2")])
+def test_token_action_and_alignment(n, u, layout):
     """``rotate_polar_tokens`` is a representation on random leading shapes; ``align_all_polar_tokens``
     undoes it copy by copy."""
     torch.manual_seed(n * 10 + u)
     x = torch.randn(2, 3, n * n, 5, dtype=torch.float64)
     for g in range(u):
         for h in range(u):
-            assert torch.equal(rotate_polar_tokens(rotate_polar_tokens(x, n, u, h), n, u, g),
-                               rotate_polar_tokens(x, n, u, g + h))
-    copies = torch.stack([rotate_polar_tokens(x, n, u, h) for h in range(u)], -3)  # (2, 3, u, N, 5)
-    assert torch.equal(align_all_polar_tokens(copies, n, u), x[..., None, :, :].expand_as(copies))
+            assert torch.equal(rotate_polar_tokens(rotate_polar_tokens(x, n, u, h, layout=layout), n, u, g,
+                                                   layout=layout),
+                               rotate_polar_tokens(x, n, u, g + h, layout=layout))
+    copies = torch.stack([rotate_polar_tokens(x, n, u, h, layout=layout) for h in range(u)], -3)  # (2, 3, u, N, 5)
+    assert torch.equal(align_all_polar_tokens(copies, n, u, layout), x[..., None, :, :].expand_as(copies))
 
 
 def test_bad_orders_and_shapes_are_refused():
@@ -58,6 +63,20 @@ def test_bad_orders_and_shapes_are_refused():
         polar_centers(0)
     with pytest.raises(ValueError, match="square"):
         polar_image(torch.zeros(1, 3, 8, 9), 2, 4)
+    # polar2: n/2 rings (n even), 2n sectors, blocks of (2p) x (p/2) samples
+    assert polar_shape(8, "polar2") == (4, 16) and polar_patch(8, "polar2") == (16, 4)
+    with pytest.raises(ValueError, match="not a multiple of 2"):
+        polar_centers(5, "polar2")
+    with pytest.raises(ValueError, match="multiple of 2"):
+        polar_patch(3, "polar2")
+    with pytest.raises(ValueError, match="C_32 does not act by a sector shift"):
+        polar_permutation(8, 32, "polar2")
+    with pytest.raises(ValueError, match="patch layout must be one of"):
+        polar_centers(8, "hex")
+    with pytest.raises(ValueError, match="not a polar layout"):
+        polar_permutation(8, 4, "square")
+    with pytest.raises(ValueError, match="out of range"):
+        rotate_polar_tokens(torch.zeros(64, 2), 8, 4, 1, dim=2)
     with pytest.raises(ValueError, match="floating"):
         polar_image(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), 2, 4)
     with pytest.raises(ValueError, match="patch layout"):
@@ -107,16 +126,19 @@ def test_polar_image_commutes_with_quarter_turns_exactly(dtype, tol):
     assert 0 < e45 < 0.02
 
 
-@pytest.mark.parametrize("n,u", [(6, 2), (6, 3), (6, 6), (8, 4), (8, 8)])
-def test_frame_averaging_is_exact_on_every_element(n, u):
+@pytest.mark.parametrize("n,u,layout", [(6, 2, "polar"), (6, 3, "polar"), (6, 6, "polar"), (8, 4, "polar"),
+                                         (8, 8, "polar"), (6, 4, "polar2"), (6, 3, "polar2"), (8, 16, "polar2")])
+def test_frame_averaging_is_exact_on_every_element(n, u, layout):
     """Random polar TinyViT, float64: frame averaging of the polar image rolled by g is ``A(g)``
-    of the original's (``z_eq``) and the same (``z_inv``) for EVERY g of C_u, u | n -- odd and
-    even orders, batch sizes 1 and 3."""
+    of the original's (``z_eq``) and the same (``z_inv``) for EVERY g of C_u, u dividing the
+    sectors -- odd and even orders (polar2: C_4 on 6 x 6 tokens and C_16 on 8 x 8, which the
+    n x n layout does not carry), batch sizes 1 and 3."""
     torch.manual_seed(u)
-    vit = TinyViT(image_size=4 * n, patch=4, dim=8, depth=1, heads=2, layout="polar").double().eval()
+    vit = TinyViT(image_size=4 * n, patch=4, dim=8, depth=1, heads=2, layout=layout).double().eval()
+    lay = layout
 
     class OnPolar(torch.nn.Module):  # the same encoder, fed polar images directly
-        layout, grid = "polar", n
+        layout, grid = lay, n
 
         def patch_pixels(self, P):
             return P
@@ -129,15 +151,15 @@ def test_frame_averaging_is_exact_on_every_element(n, u):
         with torch.no_grad():
             z0, i0 = frame_average(OnPolar(), P, u)
             for g in range(u):
-                zg, ig = frame_average(OnPolar(), rotate_polar_image(P, n, u, g), u)
-                assert torch.allclose(zg, act_tokens(z0, g, u, n, layout="polar"), atol=1e-12, rtol=0), g
+                zg, ig = frame_average(OnPolar(), rotate_polar_image(P, n, u, g, layout), u)
+                assert torch.allclose(zg, act_tokens(z0, g, u, n, layout=layout), atol=1e-12, rtol=0), g
                 assert torch.allclose(ig, i0, atol=1e-12, rtol=0), g
     # the same path from square images: frame_average(vit, x) samples the polar image once
     x = torch.rand(2, 3, 4 * n, 4 * n, dtype=torch.float64)
     with torch.no_grad():
         assert torch.equal(frame_average(vit, x, u)[0], frame_average(OnPolar(), vit.patch_pixels(x), u)[0])
     with pytest.raises(ValueError, match="does not act by a sector shift"):
-        frame_average(vit, x, 5 if n % 5 else 7)
+        frame_average(vit, x, 5 if (2 * n) % 5 else 7)
 
 
 BK = dict(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)
@@ -157,22 +179,22 @@ def _policy(u, layout, seed=0):
     return p.eval()
 
 
-@pytest.mark.parametrize("u", [4, 8])
-def test_polar_equivla_exact_on_quarter_turns_end_to_end(u):
+@pytest.mark.parametrize("u,layout", [(4, "polar"), (8, "polar"), (8, "polar2"), (16, "polar2")])
+def test_polar_equivla_exact_on_quarter_turns_end_to_end(u, layout):
     """Random-weight C_4 / C_8 EquiVLA (grounded perception, the app's default) on a polar
-    backbone and rendered simulator scenes: the action chunk of the scene rotated by the policy's
-    exact operator (rot90 of the top image) is the rotated chunk to <= 1e-5 on every quarter turn;
-    the 45-degree coset (image interpolation, no token displacement left) is reported beside the
-    square grid's."""
+    backbone, and C_8 / C_16 on the polar2 layout's 16 sectors, on rendered simulator scenes:
+    the action chunk of the scene rotated by the policy's exact operator (rot90 of the top image)
+    is the rotated chunk to <= 1e-5 on every quarter turn; the other elements (image
+    interpolation, no token displacement left) are reported beside the square grid's."""
     from scenes import rendered_scenes
     from test_tie_consistent import chunk_errors
     t0 = time.perf_counter()
     obs = rendered_scenes((("pick_place", 3), ("stack", 5)))
     q = u // 4
     els = list(range(1, u))
-    pol = chunk_errors(_policy(u, "polar"), obs, els)
+    pol = chunk_errors(_policy(u, layout), obs, els)
     sq = chunk_errors(_policy(u, "square"), obs, els)
-    print(f"C_{u} end-to-end max rel chunk error (deg: polar / square): "
+    print(f"C_{u} end-to-end max rel chunk error (deg: {layout} / square): "
           + ", ".join(f"{360 * g / u:g}: {pol[g]:.1e} / {sq[g]:.1e}" for g in els) + f" [{time.perf_counter() - t0:.1f}s]")
     assert max(pol[g] for g in els if g % q == 0) <= 1e-5, pol
     assert all(math.isfinite(v) for v in pol.values())
@@ -185,9 +207,11 @@ def test_policy_refuses_an_order_the_polar_layout_does_not_carry():
                      backbone_kwargs={**BK, "layout": "polar"})
 
 
-def test_polar_backbone_saves_loads_and_pretrains(tmp_path):
+@pytest.mark.parametrize("layout", ["polar", "polar2"])
+def test_polar_backbone_saves_loads_and_pretrains(tmp_path, layout):
     """The layout is part of the backbone's config (square backbones keep the metadata they had);
-    a tiny pretraining runs on it (reconstruction of the polar patches) and lowers its loss."""
+    a tiny pretraining runs on it (reconstruction of the polar patches) and lowers its loss; the
+    wrist tokens pool over the layout's token grid."""
     sq = Backbone(**BK)
     assert "layout" not in sq.config()["vit"] and sq.layout == "square"
     rng = np.random.default_rng(0)
@@ -200,14 +224,20 @@ def test_polar_backbone_saves_loads_and_pretrains(tmp_path):
     frames = dict(top=top, wrist=top.copy(), focus_xy=focus, instruction=["put the red block on the blue pad"] * N)
     from models.pretrain import pretrain_backbone
     bb = pretrain_backbone(frames, steps=30, batch=8, log_every=10, log=None, progress=False, half_width=0.22,
-                           layout="polar", **BK)
-    assert bb.layout == "polar" and bb.pretrain_log[-1]["rec"] < bb.pretrain_log[0]["rec"]
+                           layout=layout, **BK)
+    assert bb.layout == layout and bb.pretrain_log[-1]["rec"] < bb.pretrain_log[0]["rec"]
     bb.save(tmp_path / "polar.safetensors")
     back = Backbone.load(tmp_path / "polar.safetensors")
-    assert back.layout == "polar" and back.fingerprint() == bb.fingerprint()
+    assert back.layout == layout and back.fingerprint() == bb.fingerprint()
     x = torch.rand(2, 3, 32, 32)
     with torch.no_grad():
         assert torch.equal(back.vit(x), bb.vit(x))
+        t = bb.vit(x)  # (2, 64, D), row-major over token_grid
+        rows, cols = bb.token_grid
+        assert (rows, cols) == ((8, 8) if layout == "polar" else (4, 16))
+        grid = t.transpose(1, 2).reshape(2, -1, rows, cols)  # wrist pooling: mean over equal blocks
+        want = grid.reshape(2, -1, 4, rows // 4, 4, cols // 4).mean((3, 5)).flatten(2).transpose(1, 2)
+        assert torch.allclose(bb.wrist_tokens(x), want, atol=1e-6)
 
 
 def test_train_patch_layout_flag_is_checked_before_any_work(tmp_path, capsys):
@@ -238,6 +268,9 @@ def test_defect_cli_polar_layout(capsys):
     assert all(r["max_mismatch"] == 0 and r["delta_max"] == 0 and r["nonzero_pairs"] == "0/9" for r in rows)
     main(["--grid", "8", "--layout", "polar"])
     assert "0/64" in capsys.readouterr().out
+    main(["--grid", "8", "--order", "16", "--layout", "polar2", "--json"])  # C_16 on 4 rings x 16 sectors
+    r = json.loads(capsys.readouterr().out)
+    assert r["layout"] == "polar2" and r["max_mismatch"] == 0 and r["delta_max"] == 0 and r["nonzero_pairs"] == "0/256"
     with pytest.raises(SystemExit):
         main(["--grid", "6", "--order", "4", "--layout", "polar"])
     assert "does not act by a sector shift" in capsys.readouterr().err
@@ -258,8 +291,9 @@ def test_reassignment_error_command_measures_the_polar_layout(capsys):
         assert r["chunk_odd_mean"] > 1e-4
 
 
-@pytest.mark.parametrize("n,u", [(8, 8), (6, 3), (6, 6), (8, 4)])
-def test_keypoint_readouts_on_the_polar_layout_exact_on_every_element(n, u):
+@pytest.mark.parametrize("n,u,layout", [(8, 8, "polar"), (6, 3, "polar"), (6, 6, "polar"), (8, 4, "polar"),
+                                         (8, 16, "polar2"), (6, 4, "polar2")])
+def test_keypoint_readouts_on_the_polar_layout_exact_on_every_element(n, u, layout):
     """``RegularSpatialKeypoints`` (regular fields -> 2K regular fields) and ``SpatialKeypoints``
     (invariant logits -> K rho_1 vectors) on polar token centres: exact for EVERY g of C_u (u | n),
     odd and even orders, where the square grid is exact only on the quarter turns.  float32, the
@@ -267,8 +301,8 @@ def test_keypoint_readouts_on_the_polar_layout_exact_on_every_element(n, u):
     from cyclic import Rep
     from models.perceptor import RegularSpatialKeypoints, SpatialKeypoints
     torch.manual_seed(n + u)
-    reg = RegularSpatialKeypoints(3, 4, u, n, "polar")
-    inv = SpatialKeypoints(5, 3, n, "polar")
+    reg = RegularSpatialKeypoints(3, 4, u, n, layout)
+    inv = SpatialKeypoints(5, 3, n, layout)
     with torch.no_grad():
         for mod in (reg, inv):
             for prm in mod.parameters():
@@ -278,7 +312,7 @@ def test_keypoint_readouts_on_the_polar_layout_exact_on_every_element(n, u):
     with torch.no_grad():
         yr, yi = reg(z), inv(f)
         for g in range(u):
-            assert torch.allclose(reg(act_tokens(z, g, u, n, layout="polar")), Rep.regular(u, 8).act(g, yr),
+            assert torch.allclose(reg(act_tokens(z, g, u, n, layout=layout)), Rep.regular(u, 8).act(g, yr),
                                   atol=1e-5, rtol=1e-5), g
-            assert torch.allclose(inv(rotate_polar_tokens(f, n, u, g)), Rep("3xR1", u).act(g, yi),
+            assert torch.allclose(inv(rotate_polar_tokens(f, n, u, g, layout=layout)), Rep("3xR1", u).act(g, yi),
                                   atol=1e-5, rtol=1e-5), g
