@@ -8,10 +8,11 @@ patch grid; the actor's and perceptor's weights perturbed by N(0, 0.1^2) so the
 zero-initialised gates and residuals are active; ``--weight-seed``) is built once per group
 order, and the same weights are run with each ``reassignment`` scheme
 (:data:`cyclic.grid.SCHEMES`: paper, consistent, bilinear).  ``--backbone PATH`` loads a
-pretrained frozen backbone instead of the random one (the heads stay random).  The pseudo-scheme
-``polar`` (``--schemes ... polar``) is the polar patch layout of :mod:`cyclic.polar` instead: a
-random polar backbone from the same seed, or ``--polar-backbone PATH`` (other weights than the
-square schemes', which share theirs; its tau is the exact sector shift).
+pretrained frozen backbone instead of the random one (the heads stay random).  The pseudo-schemes
+``polar`` and ``polar2`` (``--schemes ... polar polar2``) are the polar patch layouts of
+:mod:`cyclic.polar` instead: a random polar backbone from the same seed, or ``--polar-backbone
+FILE...`` (each file used for its own layout; other weights than the square schemes', which
+share theirs; tau is the exact sector shift).
 
 Scenes: ``--tasks`` x ``--seeds`` simulator resets.  The observation of the rotated scene is
 made in one of two ways (``--source``):
@@ -53,6 +54,7 @@ from pathlib import Path
 import torch
 
 from cyclic.grid import SCHEMES
+from cyclic.polar import POLAR_LAYOUTS
 
 SCHEMES_DEFAULT = ("paper", "consistent", "bilinear")
 MEASURES = ("chunk", "z_eq", "z_al", "z_inv")
@@ -63,10 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python3 -m experiments.diagnostics.reassignment_error",
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--orders", type=int, nargs="+", default=[8, 16], help="group orders u (multiples of 4)")
-    ap.add_argument("--schemes", nargs="+", default=list(SCHEMES_DEFAULT), choices=SCHEMES + ("polar",),
-                    help="reassignment schemes (cyclic.grid.SCHEMES), or polar: the polar patch layout")
-    ap.add_argument("--polar-backbone", default="",
-                    help="with --schemes polar: a pretrained polar backbone file (default: random weights)")
+    ap.add_argument("--schemes", nargs="+", default=list(SCHEMES_DEFAULT), choices=SCHEMES + tuple(POLAR_LAYOUTS),
+                    help="reassignment schemes (cyclic.grid.SCHEMES), or a polar patch layout (polar, polar2)")
+    ap.add_argument("--polar-backbone", nargs="+", default=[], metavar="FILE",
+                    help="with --schemes polar / polar2: pretrained polar backbone files, each used for the "
+                         "layout it has (default: random weights)")
     ap.add_argument("--source", nargs="+", default=["sim", "image"], choices=["sim", "image"],
                     help="how the rotated observation is made (module docstring)")
     ap.add_argument("--tasks", nargs="+", default=["pick_place", "stack", "place", "align"])
@@ -126,7 +129,7 @@ def measure(policy, observations: list[dict], noise: torch.Tensor) -> dict:
     from cyclic import rotate_polar_tokens, rotate_tokens
     from models.perceptor import act_tokens, aligned_invariant
     u, n, scheme, layout = policy.u, policy.backbone.grid, policy.config.reassignment, policy.backbone.layout
-    move = ((lambda x, g: rotate_polar_tokens(x, n, u, g)) if layout == "polar" else
+    move = ((lambda x, g: rotate_polar_tokens(x, n, u, g, layout=layout)) if layout != "square" else
             (lambda x, g: rotate_tokens(x, n, u, g, scheme=scheme)))
     o0 = observations[0]
     f0 = policy.encode_frames(o0["top"], o0["wrist"])
@@ -174,7 +177,7 @@ def table(paths) -> str:
            "chunk, mean off the quarter turns (sim / image) | z_eq 45 deg (sim / image) | "
            "z_al 45 deg (sim / image) | z_inv 45 deg (sim / image) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
-    rank = SCHEMES + ("polar",)
+    rank = SCHEMES + tuple(POLAR_LAYOUTS)
     order = lambda key: (key[0], key[1] != "random", key[1], key[2], rank.index(key[3]))
     for (u, bb, ws, scheme), by in sorted(rows.items(), key=lambda kv: order(kv[0])):
         g, bb = u // 8, Path(bb).name
@@ -200,6 +203,14 @@ def main(argv=None) -> int:
                              f"(the quarter turns are the exact reference)")
     torch.manual_seed(a.weight_seed)
     backbone = Backbone.load(a.backbone) if a.backbone else Backbone(image_size=a.image_size, patch=8)
+    polar = {}  # layout -> (pretrained polar backbone, its file)
+    for f in a.polar_backbone:
+        pb = Backbone.load(f)
+        if pb.layout == "square":
+            raise SystemExit(f"--polar-backbone {f}: not a polar backbone")
+        if pb.layout in polar:
+            raise SystemExit(f"--polar-backbone: two files with the {pb.layout} layout ({polar[pb.layout][1]}, {f})")
+        polar[pb.layout] = (pb, f)
     size = backbone.image_size
     scenes = len(a.tasks) * len(a.seeds)
     for u in a.orders:
@@ -208,14 +219,12 @@ def main(argv=None) -> int:
             obs["sim"] = sim_observations(a.tasks, a.seeds, size, u)
         ref = None
         for scheme in a.schemes:
-            if scheme == "polar":  # the polar layout: its own backbone, tau the exact sector shift
-                if a.polar_backbone:
-                    pb = Backbone.load(a.polar_backbone)
+            if scheme in POLAR_LAYOUTS:  # a polar layout: its own backbone, tau the exact sector shift
+                if scheme in polar:
+                    pb = polar[scheme][0]
                 else:
                     torch.manual_seed(a.weight_seed)
-                    pb = Backbone(image_size=a.image_size, patch=8, layout="polar")
-                if pb.layout != "polar":
-                    raise SystemExit(f"--polar-backbone {a.polar_backbone}: not a polar backbone")
+                    pb = Backbone(image_size=a.image_size, patch=8, layout=scheme)
                 policy = random_policy(u, "consistent", pb, a.weight_seed)
             else:
                 policy = random_policy(u, scheme, backbone, a.weight_seed)
@@ -229,7 +238,8 @@ def main(argv=None) -> int:
             noise = torch.randn(scenes, *policy.chunk_shape, generator=torch.Generator().manual_seed(0))
             for source in a.source:
                 per = measure(policy, obs[source], noise)
-                bb = (a.polar_backbone or "random") if scheme == "polar" else (a.backbone or "random")
+                bb = ((polar[scheme][1] if scheme in polar else "random") if scheme in POLAR_LAYOUTS
+                      else (a.backbone or "random"))
                 print(json.dumps(summarise(u, scheme, source, scenes, per, a.weight_seed, bb)), flush=True)
     return 0
 
