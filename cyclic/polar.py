@@ -186,17 +186,10 @@ def polar_permutation(n, u, layout: str = "polar") -> torch.Tensor:
     return _permutation(check_polar(n, u, layout), u, _factor(layout)).clone()
 
 
-def _check_tokens(x, n: int, dim: int, layout: str) -> int:
-    if not isinstance(x, torch.Tensor):
-        raise ValueError(f"tokens must be a torch.Tensor, got {type(x).__name__}")
-    if x.dim() < 1 or not -x.dim() <= dim < x.dim():
-        raise ValueError(f"token axis {dim} out of range for shape {tuple(x.shape)}")
-    d = dim % x.dim()
-    if x.shape[d] != n * n:
-        R, S = polar_shape(n, layout)
-        raise ValueError(f"expected {n * n} tokens ({layout} {R} rings x {S} sectors) on axis {dim}, "
-                         f"got shape {tuple(x.shape)}")
-    return d
+def _check_tokens(x, n: int, dim: int) -> int:
+    # N = n*n tokens on every layout: the square grid's check (axis in range, its length)
+    from .grid import _check_tokens as check
+    return check(x, n, dim)
 
 
 def rotate_polar_tokens(x: torch.Tensor, n, u, g, dim: int = -2, layout: str = "polar") -> torch.Tensor:
@@ -206,7 +199,7 @@ def rotate_polar_tokens(x: torch.Tensor, n, u, g, dim: int = -2, layout: str = "
     u = check_order(u)
     n = check_polar(n, u, layout)
     g = check_element(g, u)
-    d = _check_tokens(x, n, dim, layout)
+    d = _check_tokens(x, n, dim)
     return x.index_select(d, _permutation(n, u, _factor(layout))[(-g) % u].to(x.device))
 
 
@@ -219,7 +212,7 @@ def align_all_polar_tokens(x: torch.Tensor, n, u, layout: str = "polar") -> torc
     n = check_polar(n, u, layout)
     if not isinstance(x, torch.Tensor) or x.dim() < 3 or x.shape[-3] != u:
         raise ValueError(f"expected tokens (..., u={u}, N, D), got {tuple(getattr(x, 'shape', ()))}")
-    _check_tokens(x, n, -2, layout)
+    _check_tokens(x, n, -2)
     lead, N, D = x.shape[:-3], n * n, x.shape[-1]
     idx = _permutation(n, u, _factor(layout)).to(x.device)
     return torch.gather(x, -2, idx[:, :, None].expand(*lead, u, N, D))

@@ -57,7 +57,7 @@ def test_bad_orders_and_shapes_are_refused():
         polar_permutation(8, 16)
     with pytest.raises(ValueError, match="C_3 .*does not"):
         rotate_polar_tokens(torch.zeros(64, 2), 8, 3, 1)
-    with pytest.raises(ValueError, match="expected 64 tokens"):
+    with pytest.raises(ValueError, match="= 64 tokens, got 63"):
         rotate_polar_tokens(torch.zeros(63, 2), 8, 4, 1)
     with pytest.raises(ValueError, match="n .*int >= 1"):
         polar_centers(0)
