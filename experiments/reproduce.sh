@@ -428,7 +428,9 @@ case "${QUEUE:-all}" in
   main) main_job ;;
   main-polar) main_polar ;;
   main-polar2) main_polar polar2 ;;
-  main-square) for s in ${SEEDS:-0 1}; do main_one square $s & done; wait ;;  # the main job, square grid, this machine and code
+  main-square) for s in ${SEEDS:-0 1}; do  # the main job, square grid, this machine and code, and its epsilon_eq
+      { main_one square $s && result "$R/equivariance-main-square-s$s.json" equivariance --run runs/main-square-s$s \
+          --observations 32; } & done; wait ;;
   main-baseline) for s in ${SEEDS:-0 1}; do  # table 7's baseline rows (the reference of epsilon_eq's ratio)
       { main_one baseline $s --variant baseline && result "$R/equivariance-main-baseline-s$s.json" equivariance \
           --run runs/main-baseline-s$s --observations 32; } & done; wait ;;

@@ -501,6 +501,7 @@ def _table_group_order(d: Path) -> None:
 POLAR_RUNS = (("grounded", "EquiVLA, square grid (table 1e)"),
               ("square", "EquiVLA, square grid, rerun beside the polar runs (`QUEUE=main-square`)"),
               ("polar", "EquiVLA, polar layout (`--patch-layout polar`)"),
+              ("polar2", "EquiVLA, polar2 layout (`--patch-layout polar2`: 4 rings x 16 sectors)"),
               ("baseline", "baseline, square grid (`--variant baseline`)"))
 
 
