@@ -24,6 +24,7 @@
 #   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
 #   QUEUE=main-polar bash experiments/reproduce.sh # the main job on the polar patch layout (MAIN_BASELINE=1: + the baseline)
 #   QUEUE=main-polar2 bash experiments/reproduce.sh # the same on the polar2 layout (n/2 rings x 2n sectors)
+#   QUEUE=main-focus bash experiments/reproduce.sh # table 7's focus-head errors on held-out frames
 #   QUEUE=main-square bash experiments/reproduce.sh # the main job (square grid) again, as table 7's same-code reference
 #   QUEUE=main-baseline bash experiments/reproduce.sh # the main job with --variant baseline, and its epsilon_eq (SEEDS=...)
 #   QUEUE=narrow-new bash experiments/reproduce.sh # only table 2b: the main job's configuration trained narrow
@@ -424,8 +425,24 @@ align_job() {
   done
 }
 
+# the focus head's held-out error (open loop, `place` held-out demonstrations) of table 7's runs
+main_focus() {
+  local r f
+  [ -f data/place-heldout-absolute/index.json ] || python3 -m sim.collect --task place --episodes 30 \
+    --control absolute --out data/place-heldout-absolute --workers 1 --seed-start 850000 || return 1
+  for r in main-square-s0 main-square-s1 main-polar-s0 main-polar-s1 main-polar2-s0 main-polar2-s1 \
+           main-baseline-s0 main-baseline-s1; do
+    f="$R/focus-$r.json"
+    [ -s "$f" ] || [ ! -f "runs/$r/policy/manifest.json" ] && continue
+    python3 -m experiments.diagnostics.diagnose_policy --run runs/$r --data data/place-heldout-absolute \
+      --frames 256 --samples 2 > "$f.tmp" && mv "$f.tmp" "$f"
+  done
+  return 0
+}
+
 case "${QUEUE:-all}" in
   main) main_job ;;
+  main-focus) main_focus ;;
   main-polar) main_polar ;;
   main-polar2) main_polar polar2 ;;
   main-square) for s in ${SEEDS:-0 1}; do  # the main job, square grid, this machine and code, and its epsilon_eq
@@ -469,7 +486,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, main-polar, main-polar2, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, main-focus, main-polar, main-polar2, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main*|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"

@@ -523,6 +523,16 @@ def _table_polar(d: Path) -> None:
         if all(load(d, f"success-main-{k}-s{s}.json") for s in (0, 1)):
             print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
                   f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
+    focus = [(k, s, load(d, f"focus-main-{k}-s{s}.json")) for k, _ in POLAR_RUNS for s in (0, 1)]
+    focus = [(k, s, j) for k, s, j in focus if j]
+    if focus:
+        print("\nThe focus head on held-out frames (`QUEUE=main-focus`; 256 frames of 30 held-out `place` "
+              "demonstrations, medians, cm):\n")
+        print("| method | seed | object error | destination error | object prediction moved by a swapped instruction |\n"
+              "|---|---|---|---|---|")
+        for k, s, j in focus:
+            print(f"| {dict(POLAR_RUNS)[k]} | {s} | {100 * j['focus_err_object_m']:.2f} | "
+                  f"{100 * j['focus_err_destination_m']:.2f} | {100 * j['focus_shift_swapped_object_m']:.2f} |")
     rows = [(k, s, load(d, f"equivariance-main-{k}-s{s}.json")) for k, _ in POLAR_RUNS for s in (0, 1)]
     rows = [(k, s, r) for k, s, j in rows if j for r in j["results"].values()]
     if not rows:
