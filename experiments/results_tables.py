@@ -510,7 +510,7 @@ def _table_polar(d: Path) -> None:
     scene sets, two seeds) and epsilon_eq with its ratio to the same configuration's baseline."""
     if not any(load(d, f"success-main-polar-s{s}.json") for s in (0, 1)):
         return
-    print("\n### 7. A polar patch layout: the main job, square grid against polar patches "
+    print("\n### 7. Polar patch layouts: the main job, square grid against polar and polar2 patches "
           "(50 episodes per cell; Wilson 95% CI)\n")
     print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
           "|---|---|---|---|---|")
