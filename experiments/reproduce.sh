@@ -24,6 +24,7 @@
 #   QUEUE=tasks-axis-backbone-fraction bash experiments/reproduce.sh # the three variants on FRACTION (0.25) of the demos
 #   QUEUE=main-polar bash experiments/reproduce.sh # the main job on the polar patch layout (MAIN_BASELINE=1: + the baseline)
 #   QUEUE=main-polar2 bash experiments/reproduce.sh # the same on the polar2 layout (n/2 rings x 2n sectors)
+#   QUEUE=main-pick-place bash experiments/reproduce.sh # table 1g: the main job's configuration on pick_place
 #   QUEUE=main-focus bash experiments/reproduce.sh # table 7's focus-head errors on held-out frames
 #   QUEUE=main-square bash experiments/reproduce.sh # the main job (square grid) again, as table 7's same-code reference
 #   QUEUE=main-baseline bash experiments/reproduce.sh # the main job with --variant baseline, and its epsilon_eq (SEEDS=...)
@@ -425,6 +426,28 @@ align_job() {
   done
 }
 
+# table 1g: the main job's configuration on `pick_place` (3 blocks, 2 pads: the instruction selects
+# the block and the pad), EquiVLA and the baseline, two seeds each, its own backbone (pretrained by
+# the first run; the others wait for it), and the focus head's grounding on held-out frames
+main_pick_place() {
+  local bb=checkpoints/backbone-scenes-pick_place.safetensors r f
+  main_one pp-grounded 0 --tasks pick_place --backbone $bb & local first=$!
+  { while [ ! -f $bb ] && kill -0 $first 2>/dev/null; do sleep 20; done
+    [ -f $bb ] && { main_one pp-grounded 1 --tasks pick_place --backbone $bb &
+      main_one pp-baseline 0 --tasks pick_place --backbone $bb --variant baseline &
+      main_one pp-baseline 1 --tasks pick_place --backbone $bb --variant baseline & wait; }; } &
+  wait
+  [ -f data/pick_place-heldout-absolute/index.json ] || python3 -m sim.collect --task pick_place --episodes 30 \
+    --control absolute --out data/pick_place-heldout-absolute --workers 1 --seed-start 850000 || return 1
+  for r in main-pp-grounded-s0 main-pp-grounded-s1 main-pp-baseline-s0 main-pp-baseline-s1; do
+    f="$R/focus-$r.json"
+    [ -s "$f" ] || [ ! -f "runs/$r/policy/manifest.json" ] && continue
+    python3 -m experiments.diagnostics.diagnose_policy --run runs/$r --data data/pick_place-heldout-absolute \
+      --frames 256 --samples 2 > "$f.tmp" && mv "$f.tmp" "$f"
+  done
+  return 0
+}
+
 # the focus head's held-out error (open loop, `place` held-out demonstrations) of table 7's runs
 main_focus() {
   local r f
@@ -443,6 +466,7 @@ main_focus() {
 case "${QUEUE:-all}" in
   main) main_job ;;
   main-focus) main_focus ;;
+  main-pick-place) main_pick_place ;;
   main-polar) main_polar ;;
   main-polar2) main_polar polar2 ;;
   main-square) for s in ${SEEDS:-0 1}; do  # the main job, square grid, this machine and code, and its epsilon_eq
@@ -486,7 +510,7 @@ case "${QUEUE:-all}" in
     tasks_new_yaw 0 & tasks_new_yaw 1 & wait; tasks_new_analyses ;;
   all) place_setup; { queue_a; abs_a; } & { queue_b; abs_b; } & wait
        tasks_setup; tasks_a & tasks_b & wait; tasks_analyses ;;
-  *) echo "unknown QUEUE=$QUEUE (main, main-focus, main-polar, main-polar2, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
+  *) echo "unknown QUEUE=$QUEUE (main, main-focus, main-pick-place, main-polar, main-polar2, main-square, main-baseline, align, a, b, abs, abs-a, abs-b, tasks, tasks-a, tasks-b, tasks-new, tasks-anchor, tasks-near, tasks-slow, tasks-objects, tasks-teacher, tasks-teacher-anchor, tasks-teacher-anchor-near, tasks-teacher-anchor-near-open, tasks-axis-backbone, tasks-axis-backbone-plain, tasks-axis-backbone-others, tasks-axis-backbone-n4, tasks-axis-backbone-ema, tasks-axis-backbone-fraction, narrow-new, or unset for all)" >&2; exit 2 ;;
 esac
 case "${QUEUE:-all}" in tasks*|main*|align|narrow-new) ;; *) place_analyses ;; esac
 echo "done: results in $R"
