@@ -363,6 +363,41 @@ def _table_grounded(d: Path) -> None:
                   f"{train_time(run)} |")
 
 
+PICK_PLACE_RUNS = (("pp-grounded", "EquiVLA (the main job's configuration)"),
+                   ("pp-baseline", "baseline (`--variant baseline`)"))
+
+
+def _table_pick_place(d: Path) -> None:
+    """Table 1g: the main job's configuration on `pick_place` (the instruction selects the block
+    and the pad), EquiVLA and the baseline, two seeds, both scene sets, and the focus head's
+    grounding on held-out frames."""
+    if not any(load(d, f"success-main-{k}-s{s}.json") for k, _ in PICK_PLACE_RUNS for s in (0, 1)):
+        return
+    print("\n### 1g. The main job's configuration on `pick_place`: 3 blocks and 2 pads, the instruction names "
+          "one of each (50 episodes per cell; Wilson 95% CI)\n")
+    print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
+          "|---|---|---|---|---|")
+    for k, name in PICK_PLACE_RUNS:
+        for s in (0, 1):
+            if load(d, f"success-main-{k}-s{s}.json"):
+                print(f"| {name} | {s} | {cell(success_of(d, f'main-{k}-s{s}-validation'))} | "
+                      f"{cell(success_of(d, f'main-{k}-s{s}'))} | {train_time(f'main-{k}-s{s}')} |")
+    for k, name in PICK_PLACE_RUNS:
+        if all(load(d, f"success-main-{k}-s{s}.json") for s in (0, 1)):
+            print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
+                  f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
+    focus = [(name, s, load(d, f"focus-main-{k}-s{s}.json")) for k, name in PICK_PLACE_RUNS for s in (0, 1)]
+    focus = [(name, s, j) for name, s, j in focus if j]
+    if focus:
+        print("\nThe focus head on 256 held-out frames of 30 held-out `pick_place` demonstrations (medians, cm; "
+              "swapped: every frame given another frame's instruction):\n")
+        print("| method | seed | named block error | named pad error | block prediction moved by a swapped instruction | "
+              "pad prediction moved |\n|---|---|---|---|---|---|")
+        for name, s, j in focus:
+            print(f"| {name} | {s} | {100 * j['focus_err_object_m']:.2f} | {100 * j['focus_err_destination_m']:.2f} | "
+                  f"{100 * j['focus_shift_swapped_object_m']:.2f} | {100 * j['focus_shift_swapped_destination_m']:.2f} |")
+
+
 ALIGN_RUNS = (("grounded", "EquiVLA, grounded perception"),
               ("grounded-axis", "EquiVLA, grounded perception + long-axis readout (`--axis-aux`)"),
               ("grounded-axis-rec", "the same + 50 recovery demonstrations (`--axis-aux --recovery-episodes 50`)"),
@@ -569,6 +604,7 @@ def main():
     _table_absolute(d)
     _table_language(d)
     _table_grounded(d)
+    _table_pick_place(d)
     _table_align(d)
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
