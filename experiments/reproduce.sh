@@ -426,41 +426,39 @@ align_job() {
   done
 }
 
+# focus_runs TASK RUN...: the focus head's open-loop error on TASK's held-out demonstrations
+# (30 episodes, seeds 850000+, collected if missing) of each finished RUN -> $R/focus-RUN.json
+focus_runs() {
+  local t=$1 r f; shift
+  [ -f data/$t-heldout-absolute/index.json ] || python3 -m sim.collect --task $t --episodes 30 \
+    --control absolute --out data/$t-heldout-absolute --workers 1 --seed-start 850000 || return 1
+  for r in "$@"; do
+    f="$R/focus-$r.json"
+    [ -s "$f" ] || [ ! -f "runs/$r/policy/manifest.json" ] && continue
+    python3 -m experiments.diagnostics.diagnose_policy --run runs/$r --data data/$t-heldout-absolute \
+      --frames 256 --samples 2 > "$f.tmp" && mv "$f.tmp" "$f"
+  done
+  return 0
+}
+
 # table 1g: the main job's configuration on `pick_place` (3 blocks, 2 pads: the instruction selects
 # the block and the pad), EquiVLA and the baseline, two seeds each, its own backbone (pretrained by
 # the first run; the others wait for it), and the focus head's grounding on held-out frames
 main_pick_place() {
-  local bb=checkpoints/backbone-scenes-pick_place.safetensors r f
+  local bb=checkpoints/backbone-scenes-pick_place.safetensors
   main_one pp-grounded 0 --tasks pick_place --backbone $bb & local first=$!
   { while [ ! -f $bb ] && kill -0 $first 2>/dev/null; do sleep 20; done
     [ -f $bb ] && { main_one pp-grounded 1 --tasks pick_place --backbone $bb &
       main_one pp-baseline 0 --tasks pick_place --backbone $bb --variant baseline &
       main_one pp-baseline 1 --tasks pick_place --backbone $bb --variant baseline & wait; }; } &
   wait
-  [ -f data/pick_place-heldout-absolute/index.json ] || python3 -m sim.collect --task pick_place --episodes 30 \
-    --control absolute --out data/pick_place-heldout-absolute --workers 1 --seed-start 850000 || return 1
-  for r in main-pp-grounded-s0 main-pp-grounded-s1 main-pp-baseline-s0 main-pp-baseline-s1; do
-    f="$R/focus-$r.json"
-    [ -s "$f" ] || [ ! -f "runs/$r/policy/manifest.json" ] && continue
-    python3 -m experiments.diagnostics.diagnose_policy --run runs/$r --data data/pick_place-heldout-absolute \
-      --frames 256 --samples 2 > "$f.tmp" && mv "$f.tmp" "$f"
-  done
-  return 0
+  focus_runs pick_place main-pp-grounded-s0 main-pp-grounded-s1 main-pp-baseline-s0 main-pp-baseline-s1
 }
 
 # the focus head's held-out error (open loop, `place` held-out demonstrations) of table 7's runs
 main_focus() {
-  local r f
-  [ -f data/place-heldout-absolute/index.json ] || python3 -m sim.collect --task place --episodes 30 \
-    --control absolute --out data/place-heldout-absolute --workers 1 --seed-start 850000 || return 1
-  for r in main-square-s0 main-square-s1 main-polar-s0 main-polar-s1 main-polar2-s0 main-polar2-s1 \
-           main-baseline-s0 main-baseline-s1; do
-    f="$R/focus-$r.json"
-    [ -s "$f" ] || [ ! -f "runs/$r/policy/manifest.json" ] && continue
-    python3 -m experiments.diagnostics.diagnose_policy --run runs/$r --data data/place-heldout-absolute \
-      --frames 256 --samples 2 > "$f.tmp" && mv "$f.tmp" "$f"
-  done
-  return 0
+  focus_runs place main-square-s0 main-square-s1 main-polar-s0 main-polar-s1 main-polar2-s0 main-polar2-s1 \
+    main-baseline-s0 main-baseline-s1
 }
 
 case "${QUEUE:-all}" in

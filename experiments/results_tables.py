@@ -363,6 +363,40 @@ def _table_grounded(d: Path) -> None:
                   f"{train_time(run)} |")
 
 
+def _main_success_rows(d: Path, runs) -> None:
+    """The success table of main-job runs ``runs/main-{k}-s{s}`` (``runs``: (k, name) pairs):
+    a row per finished seed, then a pooled row per k with both seeds, on the validation and the
+    evaluation scenes."""
+    print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
+          "|---|---|---|---|---|")
+    for k, name in runs:
+        for s in (0, 1):
+            if load(d, f"success-main-{k}-s{s}.json"):
+                print(f"| {name} | {s} | {cell(success_of(d, f'main-{k}-s{s}-validation'))} | "
+                      f"{cell(success_of(d, f'main-{k}-s{s}'))} | {train_time(f'main-{k}-s{s}')} |")
+    for k, name in runs:
+        if all(load(d, f"success-main-{k}-s{s}.json") for s in (0, 1)):
+            print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
+                  f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
+
+
+def _main_focus_rows(d: Path, runs, where: str) -> None:
+    """The focus head's open-loop errors of main-job runs (``focus-main-{k}-s{s}.json``, from
+    ``experiments.diagnostics.diagnose_policy``): medians in cm, and how far the predictions move
+    when every frame is given another frame's instruction."""
+    focus = [(name, s, load(d, f"focus-main-{k}-s{s}.json")) for k, name in runs for s in (0, 1)]
+    focus = [(name, s, j) for name, s, j in focus if j]
+    if not focus:
+        return
+    print(f"\nThe focus head on held-out frames ({where}; medians, cm; moved: the prediction's shift when every "
+          "frame is given another frame's instruction):\n")
+    print("| method | seed | object error | destination error | object prediction moved | destination prediction "
+          "moved |\n|---|---|---|---|---|---|")
+    for name, s, j in focus:
+        print(f"| {name} | {s} | {100 * j['focus_err_object_m']:.2f} | {100 * j['focus_err_destination_m']:.2f} | "
+              f"{100 * j['focus_shift_swapped_object_m']:.2f} | {100 * j['focus_shift_swapped_destination_m']:.2f} |")
+
+
 PICK_PLACE_RUNS = (("pp-grounded", "EquiVLA (the main job's configuration)"),
                    ("pp-baseline", "baseline (`--variant baseline`)"))
 
@@ -375,27 +409,9 @@ def _table_pick_place(d: Path) -> None:
         return
     print("\n### 1g. The main job's configuration on `pick_place`: 3 blocks and 2 pads, the instruction names "
           "one of each (50 episodes per cell; Wilson 95% CI)\n")
-    print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
-          "|---|---|---|---|---|")
-    for k, name in PICK_PLACE_RUNS:
-        for s in (0, 1):
-            if load(d, f"success-main-{k}-s{s}.json"):
-                print(f"| {name} | {s} | {cell(success_of(d, f'main-{k}-s{s}-validation'))} | "
-                      f"{cell(success_of(d, f'main-{k}-s{s}'))} | {train_time(f'main-{k}-s{s}')} |")
-    for k, name in PICK_PLACE_RUNS:
-        if all(load(d, f"success-main-{k}-s{s}.json") for s in (0, 1)):
-            print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
-                  f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
-    focus = [(name, s, load(d, f"focus-main-{k}-s{s}.json")) for k, name in PICK_PLACE_RUNS for s in (0, 1)]
-    focus = [(name, s, j) for name, s, j in focus if j]
-    if focus:
-        print("\nThe focus head on 256 held-out frames of 30 held-out `pick_place` demonstrations (medians, cm; "
-              "swapped: every frame given another frame's instruction):\n")
-        print("| method | seed | named block error | named pad error | block prediction moved by a swapped instruction | "
-              "pad prediction moved |\n|---|---|---|---|---|---|")
-        for name, s, j in focus:
-            print(f"| {name} | {s} | {100 * j['focus_err_object_m']:.2f} | {100 * j['focus_err_destination_m']:.2f} | "
-                  f"{100 * j['focus_shift_swapped_object_m']:.2f} | {100 * j['focus_shift_swapped_destination_m']:.2f} |")
+    _main_success_rows(d, PICK_PLACE_RUNS)
+    _main_focus_rows(d, PICK_PLACE_RUNS, "`QUEUE=main-pick-place`; 256 frames of 30 held-out `pick_place` "
+                                         "demonstrations")
 
 
 ALIGN_RUNS = (("grounded", "EquiVLA, grounded perception"),
@@ -547,27 +563,8 @@ def _table_polar(d: Path) -> None:
         return
     print("\n### 7. Polar patch layouts: the main job, square grid against polar and polar2 patches "
           "(50 episodes per cell; Wilson 95% CI)\n")
-    print("| method | seed | validation scenes (900,000+) | evaluation scenes (1,000,000+) | training loop wall time |\n"
-          "|---|---|---|---|---|")
-    for k, name in POLAR_RUNS:
-        for s in (0, 1):
-            if load(d, f"success-main-{k}-s{s}.json"):
-                print(f"| {name} | {s} | {cell(success_of(d, f'main-{k}-s{s}-validation'))} | "
-                      f"{cell(success_of(d, f'main-{k}-s{s}'))} | {train_time(f'main-{k}-s{s}')} |")
-    for k, name in POLAR_RUNS:
-        if all(load(d, f"success-main-{k}-s{s}.json") for s in (0, 1)):
-            print(f"| {name} | pooled | {cell(pooled([success_of(d, f'main-{k}-s{s}-validation') for s in (0, 1)]))} | "
-                  f"{cell(pooled([success_of(d, f'main-{k}-s{s}') for s in (0, 1)]))} | |")
-    focus = [(k, s, load(d, f"focus-main-{k}-s{s}.json")) for k, _ in POLAR_RUNS for s in (0, 1)]
-    focus = [(k, s, j) for k, s, j in focus if j]
-    if focus:
-        print("\nThe focus head on held-out frames (`QUEUE=main-focus`; 256 frames of 30 held-out `place` "
-              "demonstrations, medians, cm):\n")
-        print("| method | seed | object error | destination error | object prediction moved by a swapped instruction |\n"
-              "|---|---|---|---|---|")
-        for k, s, j in focus:
-            print(f"| {dict(POLAR_RUNS)[k]} | {s} | {100 * j['focus_err_object_m']:.2f} | "
-                  f"{100 * j['focus_err_destination_m']:.2f} | {100 * j['focus_shift_swapped_object_m']:.2f} |")
+    _main_success_rows(d, POLAR_RUNS)
+    _main_focus_rows(d, POLAR_RUNS, "`QUEUE=main-focus`; 256 frames of 30 held-out `place` demonstrations")
     rows = [(k, s, load(d, f"equivariance-main-{k}-s{s}.json")) for k, _ in POLAR_RUNS for s in (0, 1)]
     rows = [(k, s, r) for k, s, j in rows if j for r in j["results"].values()]
     if not rows:
