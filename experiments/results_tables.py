@@ -601,8 +601,8 @@ def main():
     _table_absolute(d)
     _table_language(d)
     _table_grounded(d)
-    _table_pick_place(d)
     _table_align(d)
+    _table_pick_place(d)
     angle_table(d, "rotation", "2. Rotation generalisation (trained on the narrow distribution; "
                 "success per whole-scene rotation, 10 episodes per angle)", away=(0.0, 45.0))
     _table_rotation50(d)
