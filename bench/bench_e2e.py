@@ -28,56 +28,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 
-import numpy as np
 import torch
 
+from bench.common import bench_policy as _policy
 from bench.common import observations as _obs
+from bench.common import interleave as _interleave
+from bench.common import train_batch as _train_batch
 from models.backbone import Backbone
-from models.policy import build_policy
 
 BACKBONE = "checkpoints/backbone.safetensors"
 
 
 def _backbone(path):
     return Backbone.load(path) if path and os.path.exists(path) else Backbone()
-
-
-def _policy(variant, u, bb, seed=0):
-    torch.manual_seed(seed)
-    p = build_policy(variant, u, backbone=bb, keypoints=8)
-    g = np.random.default_rng(0)  # cost does not depend on the statistics: fit on noise
-    p.fit_normalizer(g.normal(size=(256, p.state_dim)).astype(np.float32) * 0.1,
-                     g.normal(size=(256, p.action_dim)).astype(np.float32) * 0.02)
-    return p
-
-
-def _train_batch(p, B, gen, cached=True):
-    ob = _obs(B, p.backbone.image_size, gen)
-    batch = dict(state=ob["state"], actions=torch.randn(B, p.config.horizon, p.action_dim, generator=gen) * 0.02,
-                 instruction=ob["instruction"])
-    if cached:
-        with torch.no_grad():
-            batch["features"] = p.encode_frames(ob["top"], ob["wrist"])
-    else:
-        batch["top"], batch["wrist"] = ob["top"], ob["wrist"]
-    return batch
-
-
-def _interleave(fns: dict, rounds: int, warmup: int = 1) -> dict:
-    """Median seconds per call of each fn, calling them round-robin (noise hits all alike)."""
-    times = {k: [] for k in fns}
-    for r in range(warmup + rounds):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            if r >= warmup:
-                times[k].append(time.perf_counter() - t)
-    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def _emit(row, sink):

@@ -20,40 +20,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
-import numpy as np
 import torch
 
-from bench.common import observations as _obs
-from cyclic import LAYOUTS, POLAR_LAYOUTS, polar_shape
+from bench.common import bench_policy, interleave, observations, train_batch
+from cyclic import LAYOUTS, POLAR_LAYOUTS, check_polar
 from models.backbone import Backbone
-from models.policy import build_policy
-
-
-def _policy(layout: str, u: int, seed: int = 0):
-    torch.manual_seed(seed)
-    p = build_policy("equivla", u, backbone=Backbone(layout=layout), keypoints=8)
-    g = np.random.default_rng(0)
-    p.fit_normalizer(g.normal(size=(256, p.state_dim)).astype(np.float32) * 0.1,
-                     g.normal(size=(256, p.action_dim)).astype(np.float32) * 0.02)
-    return p
 
 
 def _carries(layout: str, u: int, n: int = 8) -> bool:
-    return layout == "square" or polar_shape(n, layout)[1] % u == 0
-
-
-def _interleave(fns: dict, rounds: int) -> dict:
-    for f in fns.values():  # warm-up
-        f()
-    times = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
-    return {k: float(np.median(v)) for k, v in times.items()}
+    """Whether the layout on n x n tokens carries C_u (every polar one: u divides its sectors)."""
+    if layout == "square":
+        return True
+    try:
+        return check_polar(n, u, layout) == n
+    except ValueError:
+        return False
 
 
 def main(argv=None) -> list:
@@ -72,27 +54,21 @@ def main(argv=None) -> list:
         ap.error("--layouts must include square (the reference of the ratios)")
     torch.set_num_threads(a.threads)
     gen = torch.Generator().manual_seed(0)
-    one = _obs(1, 64, gen)
-    many = _obs(a.batch, 64, gen)
-    pols, lat, enc, train = {}, {}, {}, {}
-    for u in a.orders:
-        for lay in a.layouts:
-            if _carries(lay, u):
-                pols[(lay, u)] = _policy(lay, u)
+    one = observations(1, 64, gen)
+    many = observations(a.batch, 64, gen)
+    pols = {(lay, u): bench_policy("equivla", u, Backbone(layout=lay))
+            for u in a.orders for lay in a.layouts if _carries(lay, u)}
     with torch.no_grad():
         for k, p in pols.items():
             p.eval()
-        lat = _interleave({k: (lambda p=p: p.predict_action_chunk(one)) for k, p in pols.items()}, a.rounds)
-        enc = _interleave({k: (lambda p=p: p.encode_frames(many["top"], many["wrist"])) for k, p in pols.items()},
-                          a.rounds)
+        lat = interleave({k: (lambda p=p: p.predict_action_chunk(one)) for k, p in pols.items()}, a.rounds)
+        enc = interleave({k: (lambda p=p: p.encode_frames(many["top"], many["wrist"])) for k, p in pols.items()},
+                         a.rounds)
     steps = {}
     for k, p in pols.items():
         p.train()
         opt = torch.optim.AdamW([q for q in p.parameters() if q.requires_grad], lr=1e-4)
-        with torch.no_grad():
-            feats = p.encode_frames(many["top"], many["wrist"])
-        b = dict(state=many["state"], instruction=many["instruction"], features=feats,
-                 actions=torch.randn(a.batch, p.config.horizon, p.action_dim, generator=gen) * 0.02)
+        b = train_batch(p, a.batch, gen)
 
         def step(p=p, opt=opt, b=b):
             loss, _ = p(b, noise_samples=2)
@@ -100,7 +76,7 @@ def main(argv=None) -> list:
             loss.backward()
             opt.step()
         steps[k] = step
-    train = _interleave(steps, a.rounds)
+    train = interleave(steps, a.rounds)
     rows = []
     for (lay, u) in pols:
         ref = ("square", u)

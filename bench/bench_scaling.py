@@ -219,7 +219,8 @@ def sweep_heads(a, emit):
 
 
 def sweep_policy(a, emit):
-    from bench.bench_e2e import _policy, _train_batch
+    from bench.common import bench_policy as _policy
+    from bench.common import train_batch as _train_batch
     from models.backbone import Backbone
     S = a.sizes
     bb = Backbone() if not a.quick else Backbone(image_size=32, patch=4, vit_dim=16, vit_depth=1, heads=2)

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import os
+import statistics
 import sys
+import time
 
 import numpy as np
 import torch
@@ -54,3 +56,41 @@ def observations(B, size, gen, data=None):
                 wrist=torch.randint(0, 256, (B, size, size, 3), dtype=torch.uint8, generator=gen),
                 state=torch.randn(B, 6, generator=gen) * 0.2,
                 instruction=["put the red block on the blue pad"] * B)
+
+
+def bench_policy(variant, u, bb, seed=0):
+    """A ``build_policy(variant, u)`` on backbone ``bb`` (8 keypoints, normaliser fitted on noise),
+    as the end-to-end benchmarks time it."""
+    from models.policy import build_policy
+    torch.manual_seed(seed)
+    p = build_policy(variant, u, backbone=bb, keypoints=8)
+    g = np.random.default_rng(0)  # cost does not depend on the statistics: fit on noise
+    p.fit_normalizer(g.normal(size=(256, p.state_dim)).astype(np.float32) * 0.1,
+                     g.normal(size=(256, p.action_dim)).astype(np.float32) * 0.02)
+    return p
+
+
+def train_batch(p, B, gen, cached=True):
+    """A training batch of B random observations for ``p`` (cached frozen-backbone features, or
+    raw images with ``cached=False``) and small random action chunks."""
+    ob = observations(B, p.backbone.image_size, gen)
+    batch = dict(state=ob["state"], actions=torch.randn(B, p.config.horizon, p.action_dim, generator=gen) * 0.02,
+                 instruction=ob["instruction"])
+    if cached:
+        with torch.no_grad():
+            batch["features"] = p.encode_frames(ob["top"], ob["wrist"])
+    else:
+        batch["top"], batch["wrist"] = ob["top"], ob["wrist"]
+    return batch
+
+
+def interleave(fns: dict, rounds: int, warmup: int = 1) -> dict:
+    """Median seconds per call of each fn, calling them round-robin (noise hits all alike)."""
+    times = {k: [] for k in fns}
+    for r in range(warmup + rounds):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            if r >= warmup:
+                times[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in times.items()}

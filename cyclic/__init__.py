@@ -66,13 +66,13 @@ __all__ += ["Sequential", "compose"]
 
 # the polar patch layout, on which every C_u with u | n acts by an exact permutation (issue 21 item 3)
 from .polar import (  # noqa: E402
-    LAYOUTS, POLAR_LAYOUTS, align_all_polar_tokens, check_layout, check_polar, is_polar, polar_centers, polar_image,
-    polar_patch, polar_permutation, polar_shape,
-    polar_defect, polar_sample_points, rotate_polar_image, rotate_polar_tokens, token_centers,
+    LAYOUTS, POLAR_LAYOUTS, align_all_polar_tokens, check_layout, check_polar, is_polar, polar_centers, polar_defect,
+    polar_image, polar_patch, polar_permutation, polar_sample_points, polar_shape, rotate_polar_image,
+    rotate_polar_tokens, token_centers,
 )
 __all__ += ["LAYOUTS", "POLAR_LAYOUTS", "check_layout", "is_polar", "polar_shape", "polar_patch", "check_polar",
-            "polar_centers", "polar_permutation", "rotate_polar_tokens", "align_all_polar_tokens", "polar_sample_points", "polar_image", "rotate_polar_image", "token_centers",
-            "polar_defect"]
+            "polar_centers", "polar_permutation", "rotate_polar_tokens", "align_all_polar_tokens",
+            "polar_sample_points", "polar_image", "rotate_polar_image", "token_centers", "polar_defect"]
 
 # whole-model export to plain torch modules (issue 18 item 3, issue 22 item 3)
 from .export import export, is_cyclic_module  # noqa: E402

@@ -121,9 +121,15 @@ def format_elements(rows: list[dict], grid: int, order: int, scheme: str) -> str
 def _polar(args, ap) -> int:
     """``--layout polar`` / ``polar2``: :func:`cyclic.polar.polar_defect` per grid, as a table or
     JSON lines."""
-    from .polar import POLAR_LAYOUTS, polar_defect
+    from .polar import POLAR_LAYOUTS, check_polar, polar_defect
     a = POLAR_LAYOUTS[args.layout]
-    bad = [n for n in args.grid if n % a or (a * n) % args.order]
+
+    def carried(n):
+        try:
+            return check_polar(n, args.order, args.layout) == n
+        except ValueError:
+            return False
+    bad = [n for n in args.grid if not carried(n)]
     if bad:
         ap.error(f"--layout {args.layout}: C_{args.order} does not act by a sector shift on grid(s) {bad} "
                  f"(n must be a multiple of {a} and the order must divide the {a}n sectors)")

@@ -382,11 +382,18 @@ main_polar() {  # main_polar [LAYOUT]
     [ -f runs/main-$lay-s$s/policy/manifest.json ] && result "$R/equivariance-main-$lay-s$s.json" equivariance \
       --run runs/main-$lay-s$s --observations 32
   done
-  if [ "${MAIN_BASELINE:-0}" = 1 ]; then
-    main_one baseline 0 --variant baseline & main_one baseline 1 --variant baseline & wait
-    result "$R/equivariance-main-baseline-s0.json" equivariance --run runs/main-baseline-s0 --observations 32
-  fi
+  [ "${MAIN_BASELINE:-0}" = 1 ] && main_baseline 0 1
   return 0
+}
+# table 7's baseline rows (the reference of epsilon_eq's ratio): the main job with --variant
+# baseline and its epsilon_eq, per seed
+main_baseline() {  # main_baseline SEED...
+  local s
+  for s in "$@"; do
+    { main_one baseline $s --variant baseline && result "$R/equivariance-main-baseline-s$s.json" equivariance \
+        --run runs/main-baseline-s$s --observations 32; } &
+  done
+  wait
 }
 
 # Table 1f: single-task `align` runs (their own backbone, pretrained on align the first time),
@@ -470,9 +477,7 @@ case "${QUEUE:-all}" in
   main-square) for s in ${SEEDS:-0 1}; do  # the main job, square grid, this machine and code, and its epsilon_eq
       { main_one square $s && result "$R/equivariance-main-square-s$s.json" equivariance --run runs/main-square-s$s \
           --observations 32; } & done; wait ;;
-  main-baseline) for s in ${SEEDS:-0 1}; do  # table 7's baseline rows (the reference of epsilon_eq's ratio)
-      { main_one baseline $s --variant baseline && result "$R/equivariance-main-baseline-s$s.json" equivariance \
-          --run runs/main-baseline-s$s --observations 32; } & done; wait ;;
+  main-baseline) main_baseline ${SEEDS:-0 1} ;;
   narrow-new) narrow_new ;;
   align) align_job ;;
   a) place_setup; queue_a ;;

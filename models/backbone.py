@@ -92,7 +92,8 @@ class TinyViT(nn.Module):
     (frame averaging rolls one polar image, :func:`models.perceptor.frame_average`).
     ``layout="polar2"``: n/2 rings x 2n sectors, ``(2 patch) x (patch / 2)`` blocks (exact for
     u | 2n).  ``.token_grid`` is the ``(rows, cols)`` of the token sequence: ``(n, n)``, or
-    ``(n/2, 2n)`` for ``"polar2"``.
+    ``(n/2, 2n)`` for ``"polar2"``; ``.patch_shape`` the ``(rows, cols)`` of one token's block of
+    :meth:`patch_pixels` output.
 
     >>> vit = TinyViT(image_size=32, patch=4, dim=16, depth=1, heads=2)
     >>> vit(torch.rand(2, 3, 32, 32)).shape, vit.grid
@@ -109,13 +110,13 @@ class TinyViT(nn.Module):
         self.layout = check_layout(layout)
         self.grid = image_size // patch
         N = self.grid ** 2
-        # the (rows, cols) of the token sequence (row-major) and one token's block of pixels
+        # the (rows, cols) of the token sequence (row-major) and of one token's block of pixels
         if is_polar(layout):
             check_polar(self.grid, layout=layout)
-            self.token_grid, kernel = polar_shape(self.grid, layout), polar_patch(patch, layout)
+            self.token_grid, self.patch_shape = polar_shape(self.grid, layout), polar_patch(patch, layout)
         else:
-            self.token_grid, kernel = (self.grid, self.grid), (patch, patch)
-        self.embed = nn.Conv2d(3, dim, kernel, stride=kernel)
+            self.token_grid, self.patch_shape = (self.grid, self.grid), (patch, patch)
+        self.embed = nn.Conv2d(3, dim, self.patch_shape, stride=self.patch_shape)
         self.pos = nn.Parameter(torch.randn(1, N, dim) * 0.02)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.blocks = nn.ModuleList([Block(dim, heads) for _ in range(depth)])

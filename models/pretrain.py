@@ -94,13 +94,6 @@ def _patchify(x, p):  # (B, 3, H, W) -> (B, N, 3*ph*pw), row-major tokens of ph 
                                                                                        C * ph * pw)
 
 
-def _patch_shape(bb, p: int) -> tuple[int, int]:
-    """(rows, cols) of one token's block of the pixels the encoder cuts (p x p; polar layouts:
-    :func:`cyclic.polar_patch`)."""
-    from cyclic import is_polar, polar_patch
-    return polar_patch(p, bb.layout) if is_polar(bb.layout) else (p, p)
-
-
 def _frame_instructions(frames: dict, n: int) -> list:
     if "instruction" in frames:
         ins = list(frames["instruction"])
@@ -364,7 +357,7 @@ def _batch_losses(bb: Backbone, heads: PretrainHeads, data: _Frames, batch: int,
     if r:  # the pixels the encoder cut into patches (a polar encoder's: the polar images)
         seen = getattr(bb.vit, "patch_pixels", None)
         imgs = torch.cat([x[:r], w[:r]])
-        target = _patchify(seen(imgs) if seen is not None else imgs, _patch_shape(bb, p))
+        target = _patchify(seen(imgs) if seen is not None else imgs, getattr(bb.vit, "patch_shape", (p, p)))
         rec_loss = ((rec - target) ** 2).mean(-1)[pm].mean()
     else:
         rec_loss = x.new_zeros(())
